@@ -1,0 +1,569 @@
+"""The UR5e over RTDE (`ur_rtde`): motion commands, safety state and the 500 Hz pose stream.
+
+The robot's pose is the ground truth of every run, so this driver cares most about two things:
+that nothing implausible is ever sent to the arm (every number is checked here, before the first
+byte leaves the host), and that each pose sample carries the time the controller measured it,
+moved onto the host clock, rather than the time Python happened to look at it.
+
+`ur_rtde` keeps only the latest RTDE package, with no history, so the poller samples it at twice
+the output rate and drops repeated controller timestamps: sampling at the output rate itself would
+alias against the controller's cycle and lose packages whenever the thread is late.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import numbers
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
+
+from drivers.interfaces import (
+    Clock,
+    DeviceError,
+    PathWaypoint,
+    PoseSample,
+    RobotFault,
+    RobotState,
+    TcpPose,
+)
+
+log = logging.getLogger(__name__)
+
+# ---------------------------------------------------------------------------------------------
+# Limits, checked before anything is sent.
+# ---------------------------------------------------------------------------------------------
+
+# UR5e datasheet: "typical TCP speed 1 m/s". The e-Series default safety configuration allows
+# 1.5 m/s and ur_rtde itself accepts up to 3 m/s, so 1.0 m/s sits below every limit the arm would
+# enforce on its own. A photoacoustic sweep runs at mm/s to a few cm/s: anything above this is a
+# unit mistake (mm/s passed as m/s), and it should fail here rather than on the controller.
+UR5E_MAX_TCP_SPEED_M_S = 1.0
+
+# URScript's default for movel is 1.2 m/s²; 1.5 m/s² leaves that default usable with headroom while
+# keeping a fibre-coupled tool near a probe in a water tank away from jerks. ur_rtde's own bound is
+# orders of magnitude higher and says nothing about safe operation of this rig.
+UR5E_MAX_TCP_ACCEL_M_S2 = 1.5
+
+# e-Series controllers publish RTDE at up to 500 Hz; a higher request is refused by the controller.
+UR5E_MAX_RTDE_FREQUENCY_HZ = 500.0
+
+# Beyond any tool a UR5e (850 mm reach) can carry: a larger TCP offset is a mm-vs-m mistake.
+UR5E_MAX_TCP_OFFSET_M = 1.0
+
+_DEFAULT_STOP_DECEL_M_S2 = 2.0
+_OFFSET_READS = 8                 # clock-offset estimate: reads, one receive period apart
+_SEQLOCK_RETRIES = 3              # re-reads when a package landed between timestamp and pose
+_ASYNC_START_GRACE_S = 1.0        # see motion_done()
+_JOIN_TIMEOUT_S = 2.0
+
+
+# ---------------------------------------------------------------------------------------------
+# The subset of ur_rtde this driver uses, typed so that test fakes are checked against it.
+# Positional-only, because the bindings' parameter names are not part of the contract.
+# ---------------------------------------------------------------------------------------------
+
+
+class RtdeControl(Protocol):
+    def moveL(self, pose: list[float], speed: float, acceleration: float, asynchronous: bool, /) -> bool: ...
+
+    def movePath(self, path: Any, asynchronous: bool, /) -> bool: ...
+
+    def stopL(self, deceleration: float, /) -> None: ...
+
+    def setTcp(self, tcp_offset: list[float], /) -> bool: ...
+
+    def getAsyncOperationProgress(self) -> int: ...
+
+    def isSteady(self) -> bool: ...
+
+    def isProgramRunning(self) -> bool: ...
+
+    def isConnected(self) -> bool: ...
+
+    def disconnect(self) -> None: ...
+
+
+class RtdeReceive(Protocol):
+    def getTimestamp(self) -> float: ...
+
+    def getActualTCPPose(self) -> list[float]: ...
+
+    def isProtectiveStopped(self) -> bool: ...
+
+    def isEmergencyStopped(self) -> bool: ...
+
+    def isConnected(self) -> bool: ...
+
+    def disconnect(self) -> None: ...
+
+
+ControlFactory = Callable[[str], RtdeControl]
+ReceiveFactory = Callable[[str, float], RtdeReceive]
+
+
+# ---------------------------------------------------------------------------------------------
+# Conversions and checks (pure, so they are tested without a robot)
+# ---------------------------------------------------------------------------------------------
+
+
+def tcp_offset_from_mm_deg(
+    x_mm: float, y_mm: float, z_mm: float, rx_deg: float, ry_deg: float, rz_deg: float
+) -> TcpPose:
+    """The lab measures the tip in mm and the pendant shows rotation vectors in deg; RTDE wants m and rad."""
+    return TcpPose(
+        x_mm / 1000.0, y_mm / 1000.0, z_mm / 1000.0,
+        math.radians(rx_deg), math.radians(ry_deg), math.radians(rz_deg),
+    )
+
+
+def _check_finite(name: str, value: float) -> None:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+        raise ValueError(f"{name} = {value!r}: must be a finite number")
+
+
+def _check_pose(name: str, pose: TcpPose) -> None:
+    if len(pose) != 6:
+        raise ValueError(f"{name}: a pose has 6 components, got {len(pose)}")
+    for field_name, value in zip(TcpPose._fields, pose, strict=True):
+        _check_finite(f"{name}.{field_name}", value)
+
+
+def _check_range(name: str, value: float, high: float, unit: str) -> None:
+    """Reject `value` outside (0, high]; zero is refused too, since the controller would never arrive."""
+    _check_finite(name, value)
+    if not 0.0 < value <= high:
+        raise ValueError(f"{name} = {value} {unit}: allowed range is (0, {high}] {unit}")
+
+
+def path_rows(
+    waypoints: Sequence[PathWaypoint],
+    max_speed_m_s: float = UR5E_MAX_TCP_SPEED_M_S,
+    max_accel_m_s2: float = UR5E_MAX_TCP_ACCEL_M_S2,
+) -> list[list[float]]:
+    """Check a path and lay it out as ur_rtde's rows [x, y, z, rx, ry, rz, speed, accel, blend].
+
+    Blend zones of neighbouring waypoints must not overlap, or the controller aborts the program
+    mid-path ("blend radius overlap"); catching it here refuses the path before the arm moves.
+    """
+    if len(waypoints) == 0:
+        raise ValueError("waypoints: a path needs at least one waypoint")
+    rows: list[list[float]] = []
+    for i, wp in enumerate(waypoints):
+        name = f"waypoints[{i}]"
+        _check_pose(f"{name}.pose", wp.pose)
+        _check_range(f"{name}.speed_m_s", wp.speed_m_s, max_speed_m_s, "m/s")
+        _check_range(f"{name}.accel_m_s2", wp.accel_m_s2, max_accel_m_s2, "m/s^2")
+        _check_finite(f"{name}.blend_m", wp.blend_m)
+        if wp.blend_m < 0.0:
+            raise ValueError(f"{name}.blend_m = {wp.blend_m} m: allowed range is [0, inf) m")
+        rows.append([*map(float, wp.pose), float(wp.speed_m_s), float(wp.accel_m_s2), float(wp.blend_m)])
+    for i in range(len(waypoints) - 1):
+        a, b = waypoints[i], waypoints[i + 1]
+        distance_m = math.dist(a.pose.position_m, b.pose.position_m)
+        if a.blend_m + b.blend_m > distance_m:
+            raise ValueError(
+                f"waypoints[{i}].blend_m + waypoints[{i + 1}].blend_m = {a.blend_m + b.blend_m} m: "
+                f"allowed range is [0, {distance_m:.6g}] m (the distance between them), or the blends overlap"
+            )
+    return rows
+
+
+def _ur_path(rows: list[list[float]]) -> Any:
+    """ur_rtde's movePath takes its own Path object, not a list; built here so the rows stay testable."""
+    from rtde_control import Path
+
+    path = Path()
+    path.appendMovelPath(rows)
+    return path
+
+
+def _default_control_factory(host: str) -> RtdeControl:
+    from rtde_control import RTDEControlInterface
+
+    control: RtdeControl = RTDEControlInterface(host)
+    return control
+
+
+def _default_receive_factory(host: str, frequency_hz: float) -> RtdeReceive:
+    from rtde_receive import RTDEReceiveInterface
+
+    receive: RtdeReceive = RTDEReceiveInterface(host, frequency_hz)
+    return receive
+
+
+# ---------------------------------------------------------------------------------------------
+# The driver
+# ---------------------------------------------------------------------------------------------
+
+
+class UR5eRobot:
+    """A UR5e e-Series behind `Robot`.
+
+    Thread use: the poller thread only touches the receive interface. Control calls are not
+    serialised here, because `stop()` must be able to cut in from the safety thread; ur_rtde can
+    only interrupt a motion that was started with `asynchronous=True`, so the orchestrator should
+    command moves asynchronously and poll `motion_done()` whenever a stop may be needed.
+    """
+
+    def __init__(
+        self,
+        host: str,
+        clock: Clock,
+        frequency_hz: float = 500.0,
+        control_factory: ControlFactory | None = None,
+        receive_factory: ReceiveFactory | None = None,
+        pose_buffer: int = 30000,
+        *,
+        max_speed_m_s: float = UR5E_MAX_TCP_SPEED_M_S,
+        max_accel_m_s2: float = UR5E_MAX_TCP_ACCEL_M_S2,
+    ) -> None:
+        if not host:
+            raise ValueError("host: must name the controller (IP address or hostname)")
+        _check_range("frequency_hz", frequency_hz, UR5E_MAX_RTDE_FREQUENCY_HZ, "Hz")
+        if pose_buffer < 1:
+            raise ValueError(f"pose_buffer = {pose_buffer}: allowed range is [1, inf) samples")
+        # The lab may tighten the driver's ceilings, never loosen them.
+        _check_range("max_speed_m_s", max_speed_m_s, UR5E_MAX_TCP_SPEED_M_S, "m/s")
+        _check_range("max_accel_m_s2", max_accel_m_s2, UR5E_MAX_TCP_ACCEL_M_S2, "m/s^2")
+        self.host = host
+        self._clock = clock
+        self._frequency_hz = float(frequency_hz)
+        self._control_factory: ControlFactory = control_factory or _default_control_factory
+        self._receive_factory: ReceiveFactory = receive_factory or _default_receive_factory
+        self.max_speed_m_s = float(max_speed_m_s)
+        self.max_accel_m_s2 = float(max_accel_m_s2)
+
+        self._control: RtdeControl | None = None
+        self._receive: RtdeReceive | None = None
+        self._offset_ns = 0
+        self._poses: deque[PoseSample] = deque(maxlen=pose_buffer)
+        self._poses_lock = threading.Lock()
+        self._stop_poller = threading.Event()
+        self._poller: threading.Thread | None = None
+        self._missed = 0
+        self._overflowed = 0
+        # motion_done() bookkeeping for the last asynchronous command
+        self._async_pending = False
+        self._async_progress_before = 0
+        self._async_seen_running = False
+        self._async_started_s = 0.0
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def connect(self) -> None:
+        if self._control is not None:
+            return
+        # Receive first: it is read-only, so a refused connection leaves no script on the controller.
+        try:
+            receive = self._receive_factory(self.host, self._frequency_hz)
+        except Exception as exc:
+            raise DeviceError(
+                f"UR5e at {self.host}: cannot open the RTDE receive interface "
+                f"at {self._frequency_hz} Hz: {exc}"
+            ) from exc
+        try:
+            control = self._control_factory(self.host)
+        except Exception as exc:
+            _quietly(receive.disconnect, f"UR5e at {self.host}: disconnect receive")
+            raise DeviceError(
+                f"UR5e at {self.host}: cannot open the RTDE control interface "
+                f"(is the pendant in Remote Control mode?): {exc}"
+            ) from exc
+        try:
+            offset_ns = self._estimate_offset_ns(receive)
+        except Exception:
+            _quietly(control.disconnect, f"UR5e at {self.host}: disconnect control")
+            _quietly(receive.disconnect, f"UR5e at {self.host}: disconnect receive")
+            raise
+        self._receive, self._control, self._offset_ns = receive, control, offset_ns
+        self._async_pending = False
+        self._stop_poller.clear()
+        self._poller = threading.Thread(target=self._poll, name=f"ur5e-poses-{self.host}", daemon=True)
+        self._poller.start()
+        log.info("UR5e at %s: connected, controller-to-host offset %d ns", self.host, offset_ns)
+
+    def close(self) -> None:
+        if self._control is None and self._receive is None and self._poller is None:
+            return
+        self.stop()
+        self._stop_poller.set()
+        if self._poller is not None:
+            self._poller.join(_JOIN_TIMEOUT_S)
+            if self._poller.is_alive():
+                log.warning("UR5e at %s: pose poller did not stop within %.1f s", self.host, _JOIN_TIMEOUT_S)
+            self._poller = None
+        if self._control is not None:
+            _quietly(self._control.disconnect, f"UR5e at {self.host}: disconnect control")
+            self._control = None
+        if self._receive is not None:
+            _quietly(self._receive.disconnect, f"UR5e at {self.host}: disconnect receive")
+            self._receive = None
+
+    # -- clock and pose stream ---------------------------------------------------------------
+
+    @property
+    def clock_offset_ns(self) -> int:
+        """Host minus controller time, estimated at connect: the controller's clock is not synchronised."""
+        return self._offset_ns
+
+    @property
+    def samples_missed(self) -> int:
+        """Controller packages skipped between two polls (gaps in the controller's timestamps)."""
+        return self._missed
+
+    @property
+    def samples_overflowed(self) -> int:
+        """Samples dropped because nobody drained the buffer in time."""
+        return self._overflowed
+
+    def _estimate_offset_ns(self, receive: RtdeReceive) -> int:
+        """Host minus controller time; the smallest over a few reads, since latency only ever adds.
+
+        The controller stamp is read before the host clock, so each difference is the offset plus
+        a non-negative transport and scheduling delay.
+        """
+        period_s = 1.0 / self._frequency_hz
+        best: int | None = None
+        for i in range(_OFFSET_READS):
+            if i:
+                time.sleep(period_s)
+            controller_s = receive.getTimestamp()
+            host_ns = self._clock.now_ns()
+            if not math.isfinite(controller_s) or controller_s <= 0.0:
+                continue  # no package received yet
+            diff_ns = host_ns - round(controller_s * 1e9)
+            best = diff_ns if best is None else min(best, diff_ns)
+        if best is None:
+            raise DeviceError(f"UR5e at {self.host}: the controller sent no timestamp; is RTDE enabled?")
+        return best
+
+    def _read_consistent(self, receive: RtdeReceive) -> tuple[float, list[float]] | None:
+        """Timestamp and pose from the same package: ur_rtde may swap packages between two getters."""
+        for _ in range(_SEQLOCK_RETRIES):
+            before_s = receive.getTimestamp()
+            pose = receive.getActualTCPPose()
+            after_s = receive.getTimestamp()
+            if before_s == after_s:
+                return before_s, list(pose)
+        return None
+
+    def _poll(self) -> None:
+        receive = self._receive
+        assert receive is not None
+        poll_s = 0.5 / self._frequency_hz
+        expected_dt_s = 1.0 / self._frequency_hz
+        last_s = -math.inf
+        failing = False
+        while not self._stop_poller.is_set():
+            try:
+                read = self._read_consistent(receive)
+            except Exception as exc:
+                if not failing:
+                    log.warning("UR5e at %s: reading the pose stream failed: %s", self.host, exc)
+                failing = True
+                self._stop_poller.wait(10 * poll_s)
+                continue
+            if failing:
+                log.info("UR5e at %s: pose stream readable again", self.host)
+                failing = False
+            if read is not None:
+                controller_s, pose = read
+                if controller_s > last_s and len(pose) == 6 and math.isfinite(controller_s):
+                    if math.isfinite(last_s):
+                        gap = round((controller_s - last_s) / expected_dt_s) - 1
+                        self._missed += max(gap, 0)
+                    last_s = controller_s
+                    sample = PoseSample(
+                        t_ns=round(controller_s * 1e9) + self._offset_ns,
+                        pose=TcpPose(*(float(v) for v in pose)),
+                        controller_time_s=controller_s,
+                    )
+                    with self._poses_lock:
+                        if len(self._poses) == self._poses.maxlen:
+                            self._overflowed += 1
+                        self._poses.append(sample)
+            self._stop_poller.wait(poll_s)
+
+    def drain_poses(self) -> list[PoseSample]:
+        with self._poses_lock:
+            samples = list(self._poses)
+            self._poses.clear()
+        return samples
+
+    # -- commands ----------------------------------------------------------------------------
+
+    def set_tcp(self, tcp_offset: TcpPose) -> None:
+        _check_pose("tcp_offset", tcp_offset)
+        length_m = math.dist(tcp_offset.position_m, (0.0, 0.0, 0.0))
+        if length_m > UR5E_MAX_TCP_OFFSET_M:
+            raise ValueError(
+                f"tcp_offset: |position| = {length_m:.4g} m: allowed range is [0, {UR5E_MAX_TCP_OFFSET_M}] m"
+            )
+        control = self._require_control()
+        if not self._call(control.setTcp, [float(v) for v in tcp_offset], what="setTcp"):
+            raise RobotFault(f"UR5e at {self.host}: setTcp refused: {self._fault_cause()}")
+
+    def tcp_pose(self) -> TcpPose:
+        receive = self._require_receive()
+        try:
+            pose = receive.getActualTCPPose()
+        except Exception as exc:
+            raise DeviceError(f"UR5e at {self.host}: cannot read the TCP pose: {exc}") from exc
+        if len(pose) != 6:
+            raise DeviceError(f"UR5e at {self.host}: TCP pose has {len(pose)} components, expected 6")
+        return TcpPose(*(float(v) for v in pose))
+
+    def move_linear(
+        self, pose: TcpPose, speed_m_s: float, accel_m_s2: float, asynchronous: bool = False
+    ) -> None:
+        _check_pose("pose", pose)
+        _check_range("speed_m_s", speed_m_s, self.max_speed_m_s, "m/s")
+        _check_range("accel_m_s2", accel_m_s2, self.max_accel_m_s2, "m/s^2")
+        control = self._require_control()
+        self._refuse_if_stopped("moveL")
+        before = self._mark_async_start(control) if asynchronous else None
+        ok = self._call(
+            control.moveL, [float(v) for v in pose], float(speed_m_s), float(accel_m_s2), bool(asynchronous),
+            what="moveL",
+        )
+        self._finish_command("moveL", ok, before)
+
+    def move_path(self, waypoints: Sequence[PathWaypoint], asynchronous: bool = False) -> None:
+        rows = path_rows(waypoints, self.max_speed_m_s, self.max_accel_m_s2)
+        control = self._require_control()
+        self._refuse_if_stopped("movePath")
+        before = self._mark_async_start(control) if asynchronous else None
+        ok = self._call(control.movePath, _ur_path(rows), bool(asynchronous), what="movePath")
+        self._finish_command("movePath", ok, before)
+
+    def motion_done(self) -> bool:
+        """True once the last motion finished or was stopped; raises `RobotFault` if a fault ended it.
+
+        ur_rtde's async progress register is >= 0 while a motion runs and toggles between -1 and -2
+        when one ends, so a finished motion is seen even if it was too short to be caught running.
+        A controller script that never toggles would leave that undecidable; after a grace period a
+        steady arm counts as done, so a caller never waits forever.
+        """
+        if not self._async_pending:
+            return True
+        control = self._require_control()
+        self._refuse_if_stopped("the last motion", clear_pending=True)
+        progress = self._call(control.getAsyncOperationProgress, what="getAsyncOperationProgress")
+        if progress >= 0:
+            self._async_seen_running = True
+            return False
+        if progress != self._async_progress_before or self._async_seen_running:
+            self._async_pending = False
+            return True
+        if time.monotonic() - self._async_started_s > _ASYNC_START_GRACE_S and self._call(
+            control.isSteady, what="isSteady"
+        ):
+            self._async_pending = False
+            return True
+        return False
+
+    def stop(self, decel_m_s2: float = _DEFAULT_STOP_DECEL_M_S2) -> None:
+        # A bad deceleration must not keep the arm moving: fall back to the default rather than raise.
+        valid = isinstance(decel_m_s2, numbers.Real) and not isinstance(decel_m_s2, bool)
+        if not (valid and math.isfinite(decel_m_s2) and decel_m_s2 > 0.0):
+            log.warning("UR5e at %s: stop(decel_m_s2=%r) invalid, using %.1f m/s^2",
+                        self.host, decel_m_s2, _DEFAULT_STOP_DECEL_M_S2)
+            decel_m_s2 = _DEFAULT_STOP_DECEL_M_S2
+        control = self._control
+        self._async_pending = False
+        if control is None:
+            return
+        try:
+            control.stopL(float(decel_m_s2))
+        except Exception as exc:
+            log.error("UR5e at %s: stopL(%.2f) failed (controller gone?): %s", self.host, decel_m_s2, exc)
+
+    def state(self) -> RobotState:
+        control, receive = self._control, self._receive
+        if control is None or receive is None:
+            return RobotState(connected=False, program_running=False, protective_stop=False,
+                              emergency_stop=False, moving=False)
+        connected = bool(_ask(receive.isConnected, False)) and bool(_ask(control.isConnected, False))
+        return RobotState(
+            connected=connected,
+            program_running=bool(_ask(control.isProgramRunning, False)),
+            protective_stop=bool(_ask(receive.isProtectiveStopped, False)),
+            emergency_stop=bool(_ask(receive.isEmergencyStopped, False)),
+            moving=not bool(_ask(control.isSteady, True)),
+        )
+
+    # -- helpers -----------------------------------------------------------------------------
+
+    def _require_control(self) -> RtdeControl:
+        if self._control is None:
+            raise DeviceError(f"UR5e at {self.host}: not connected")
+        return self._control
+
+    def _require_receive(self) -> RtdeReceive:
+        if self._receive is None:
+            raise DeviceError(f"UR5e at {self.host}: not connected")
+        return self._receive
+
+    def _call(self, fn: Callable[..., Any], *args: Any, what: str) -> Any:
+        """ur_rtde reports a dead script or link by raising RuntimeError; name the cause instead."""
+        try:
+            return fn(*args)
+        except Exception as exc:
+            raise RobotFault(f"UR5e at {self.host}: {what} failed: {self._fault_cause()} ({exc})") from exc
+
+    def _fault_cause(self) -> str:
+        receive, control = self._receive, self._control
+        if receive is not None and _ask(receive.isEmergencyStopped, False):
+            return "emergency stop"
+        if receive is not None and _ask(receive.isProtectiveStopped, False):
+            return "protective stop"
+        if receive is None or not _ask(receive.isConnected, False) or control is None or not _ask(
+            control.isConnected, False
+        ):
+            return "connection to the controller lost"
+        if not _ask(control.isProgramRunning, False):
+            return "control script not running (stopped on the pendant or by the controller)"
+        return "the controller rejected the command"
+
+    def _refuse_if_stopped(self, what: str, clear_pending: bool = False) -> None:
+        receive = self._require_receive()
+        for check, cause in ((receive.isEmergencyStopped, "emergency stop"),
+                             (receive.isProtectiveStopped, "protective stop")):
+            if _ask(check, False):
+                if clear_pending:
+                    self._async_pending = False
+                raise RobotFault(f"UR5e at {self.host}: {what}: robot is in {cause}")
+
+    def _mark_async_start(self, control: RtdeControl) -> int:
+        return int(self._call(control.getAsyncOperationProgress, what="getAsyncOperationProgress"))
+
+    def _finish_command(self, what: str, ok: Any, progress_before: int | None) -> None:
+        if not ok:
+            self._async_pending = False
+            raise RobotFault(f"UR5e at {self.host}: {what} failed: {self._fault_cause()}")
+        if progress_before is None:
+            self._async_pending = False
+        else:
+            self._async_pending = True
+            self._async_progress_before = progress_before
+            self._async_seen_running = False
+            self._async_started_s = time.monotonic()
+
+
+def _ask(fn: Callable[[], Any], default: Any) -> Any:
+    """A status getter that must not raise: a dead link reads as the given default."""
+    try:
+        return fn()
+    except Exception:
+        return default
+
+
+def _quietly(fn: Callable[[], Any], what: str) -> None:
+    try:
+        fn()
+    except Exception as exc:
+        log.warning("%s failed: %s", what, exc)

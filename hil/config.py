@@ -1,0 +1,332 @@
+"""The protocol file (what the experiment does) and the rig file (what it runs on), as pydantic models.
+
+Every number the runner, the tracker and preflight use comes from one of these two files, so a
+protocol file is the whole description of an experiment. Unknown keys are errors: a misspelt
+limit must never be silently ignored on a rig with a class 4 laser.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from drivers.geometry import RigidTransform
+
+
+class ConfigError(Exception):
+    """A protocol, rig or calibration file is unusable; the message names the file and the field."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _ordered(name: str, lo: float, hi: float) -> None:
+    if lo > hi:
+        raise ValueError(f"{name}: the first value ({lo}) must not exceed the second ({hi})")
+
+
+Vec3 = tuple[float, float, float]
+FloatRange = tuple[float, float]
+IntRange = tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=0)]]
+
+
+class PoseConfig(_Model):
+    """A pose as the lab writes it: millimetres and extrinsic x-y-z Euler angles in degrees."""
+
+    translation_mm: Vec3
+    rotation_deg: Vec3 = (0.0, 0.0, 0.0)
+
+    def transform(self) -> RigidTransform:
+        return RigidTransform.from_mm_deg(self.translation_mm, self.rotation_deg)
+
+
+# ------------------------------------------------------------------------------------------------
+# Protocol
+# ------------------------------------------------------------------------------------------------
+
+
+class LaserSettings(_Model):
+    prf_hz: float = Field(10.0, gt=0, le=100, description="pulse repetition frequency")
+    wavelength_nm: float = Field(750.0, gt=0, description="emission wavelength")
+
+
+class SweepSpec(_Model):
+    """Back-and-forth translations along the probe's lateral axis, planned in the probe frame."""
+
+    centre_mm: Vec3 = Field((0.0, 0.0, 40.0), description="sweep centre in probe (lateral, elevation, axial)")
+    axis: Literal["lateral"] = "lateral"
+    length_mm: float = Field(38.0, gt=0, le=500)
+    speed_mm_s: float = Field(9.0, gt=0)
+    accel_mm_s2: float = Field(500.0, gt=0)
+    cycles: int = Field(7, ge=1, le=1000, description="back-and-forth translations; each is two legs")
+    lead_in_s: float = Field(0.6, ge=0, le=10, description="emission before the first leg, to fill the validity window")
+
+    @property
+    def n_legs(self) -> int:
+        return 2 * self.cycles
+
+
+class ApproachSpec(_Model):
+    speed_mm_s: float = Field(50.0, gt=0)
+    accel_mm_s2: float = Field(500.0, gt=0)
+
+
+class SelectionSpec(_Model):
+    score_weight: float = Field(0.4, ge=0, le=1)
+    amplitude_weight: float = Field(0.6, ge=0, le=1)
+
+
+class ValiditySpec(_Model):
+    window_frames: int = Field(5, ge=1, le=100)
+    min_score: float = Field(0.7, ge=0, le=1)
+    max_motion_mm: float = Field(10.0, gt=0)
+
+
+class TrackingSpec(_Model):
+    detector: str = Field("das", description="a registered detector name")
+    selection: SelectionSpec = SelectionSpec()
+    validity: ValiditySpec = ValiditySpec()
+
+
+class WatchdogSpec(_Model):
+    frame_timeout_s: float = Field(2.0, gt=0, le=60, description="longest wait for the next frame")
+    pulse_timeout_s: float = Field(1.0, gt=0, le=60)
+    scanner_grace_s: float = Field(2.0, ge=0, le=60, description="scanner reconnect grace period")
+    max_dropped_frames: int = Field(10, ge=0)
+
+
+class Protocol(_Model):
+    name: str
+    description: str = ""
+    laser: LaserSettings = LaserSettings()
+    sweep: SweepSpec = SweepSpec()
+    approach: ApproachSpec = ApproachSpec()
+    tracking: TrackingSpec = TrackingSpec()
+    watchdog: WatchdogSpec = WatchdogSpec()
+    calibration: str | None = Field(None, description="calibration file, relative to the protocol file")
+    max_calibration_residual_mm: float = Field(1.0, gt=0)
+
+
+# ------------------------------------------------------------------------------------------------
+# Rig
+# ------------------------------------------------------------------------------------------------
+
+
+class WorkspaceBox(_Model):
+    """Where the tool tip may go, as an axis-aligned box in `base`."""
+
+    min_mm: Vec3
+    max_mm: Vec3
+
+    @model_validator(mode="after")
+    def _check(self) -> WorkspaceBox:
+        for axis, lo, hi in zip("xyz", self.min_mm, self.max_mm, strict=True):
+            _ordered(f"{axis} bounds", lo, hi)
+        return self
+
+    def contains_mm(self, point_mm: Vec3, margin_mm: float = 0.0) -> bool:
+        return all(
+            lo + margin_mm <= p <= hi - margin_mm
+            for p, lo, hi in zip(point_mm, self.min_mm, self.max_mm, strict=True)
+        )
+
+
+class RobotLimits(_Model):
+    max_speed_mm_s: float = Field(250.0, gt=0, le=1000, description="tool speed limit")
+    max_accel_mm_s2: float = Field(1500.0, gt=0, le=5000, description="tool acceleration limit")
+
+
+class LaserLimits(_Model):
+    wavelength_nm: FloatRange = (690.0, 950.0)
+    prf_hz: FloatRange = (1.0, 20.0)
+
+    @model_validator(mode="after")
+    def _check(self) -> LaserLimits:
+        _ordered("wavelength_nm", *self.wavelength_nm)
+        _ordered("prf_hz", *self.prf_hz)
+        return self
+
+
+class ArtifactSpec(_Model):
+    count: IntRange = (0, 1)
+    amplitude: FloatRange = (0.01, 0.5)
+    bright_fraction: float = Field(0.05, ge=0, le=1)
+    bright_amplitude: FloatRange = (0.77, 1.05)
+
+    @model_validator(mode="after")
+    def _check(self) -> ArtifactSpec:
+        _ordered("count", *self.count)
+        _ordered("amplitude", *self.amplitude)
+        _ordered("bright_amplitude", *self.bright_amplitude)
+        return self
+
+
+class ClutterSpec(_Model):
+    count: IntRange = (0, 0)
+    amplitude: FloatRange = (0.05, 0.3)
+    depth_above_tip_mm: FloatRange = (2.0, 15.0)
+
+    @model_validator(mode="after")
+    def _check(self) -> ClutterSpec:
+        _ordered("count", *self.count)
+        _ordered("amplitude", *self.amplitude)
+        _ordered("depth_above_tip_mm", *self.depth_above_tip_mm)
+        return self
+
+
+class SimSettings(_Model):
+    """The simulated world's truth, which the orchestrator never reads directly."""
+
+    seed: int = Field(0, ge=0)
+    sound_speed_m_s: float = Field(1540.0, ge=1300, le=1800)
+    channel_snr_db: FloatRange = (-5.0, 2.0)
+    tip_diameter_mm: float = Field(1.5, gt=0, le=5)
+    tip_amplitude: FloatRange = (0.9, 1.1)
+    reflection_artifacts: ArtifactSpec = ArtifactSpec()
+    clutter: ClutterSpec = ClutterSpec()
+    probe_pose_in_base: PoseConfig
+    scanner_lag_ms: float = Field(0.0, ge=-1000, le=1000, description="scanner clock behind the robot clock")
+    robot_start_mm: Vec3 | None = Field(None, description="tool tip at power-on, in base")
+    faults: list[dict[str, Any]] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _check(self) -> SimSettings:
+        _ordered("channel_snr_db", *self.channel_snr_db)
+        _ordered("tip_amplitude", *self.tip_amplitude)
+        if self.faults:
+            raise ValueError(
+                "fault injection is not available in this version; only an empty list is accepted"
+            )
+        return self
+
+
+class RealRobotConfig(_Model):
+    host: str
+    frequency_hz: float = Field(500.0, gt=0, le=500)
+    tcp_offset: PoseConfig = PoseConfig(translation_mm=(0.0, 0.0, 0.0))
+
+
+class RealLaserConfig(_Model):
+    port: str
+    baud: int | None = None
+    dialect: str | None = Field(None, description="dialect table; the shipped Opotek default when absent")
+
+
+class TriggerConfig(_Model):
+    kind: Literal["serial_box", "scanner"] = Field(
+        "serial_box", description="serial_box: a pulse counter on a serial port; scanner: the Vantage's trigger stamps"
+    )
+    port: str | None = None
+    baud: int = 115200
+
+
+class RealScannerConfig(_Model):
+    host: str
+    port: int = Field(..., ge=1, le=65535)
+
+
+class Rig(_Model):
+    name: str
+    kind: Literal["sim", "real"]
+    nominal_probe_pose_in_base: PoseConfig
+    workspace_box_mm: WorkspaceBox
+    tool_rotation_deg: Vec3 = Field((180.0, 0.0, 0.0), description="tool orientation in base during sweeps")
+    robot_limits: RobotLimits = RobotLimits()
+    laser_limits: LaserLimits = LaserLimits()
+    sim: SimSettings | None = None
+    robot: RealRobotConfig | None = None
+    laser: RealLaserConfig | None = None
+    trigger: TriggerConfig | None = None
+    scanner: RealScannerConfig | None = None
+
+    @model_validator(mode="after")
+    def _check(self) -> Rig:
+        if self.kind == "sim" and self.sim is None:
+            raise ValueError("a rig of kind 'sim' needs a 'sim' section")
+        if self.kind == "real":
+            missing = [k for k in ("robot", "laser", "scanner") if getattr(self, k) is None]
+            if missing:
+                raise ValueError(f"a rig of kind 'real' needs sections: {', '.join(missing)}")
+        return self
+
+
+# ------------------------------------------------------------------------------------------------
+# Loading, with messages a person can act on
+# ------------------------------------------------------------------------------------------------
+
+
+def _allowed_fields(model: type[BaseModel], loc: tuple[Any, ...]) -> list[str] | None:
+    """The field names allowed where an unknown key `loc[-1]` was found."""
+    current: Any = model
+    for part in loc[:-1]:
+        if isinstance(part, int) or not (isinstance(current, type) and issubclass(current, BaseModel)):
+            return None
+        field = current.model_fields.get(part)
+        if field is None:
+            return None
+        annotation = field.annotation
+        candidates = [annotation, *getattr(annotation, "__args__", ())]
+        current = next((c for c in candidates if isinstance(c, type) and issubclass(c, BaseModel)), None)
+    if isinstance(current, type) and issubclass(current, BaseModel):
+        return list(current.model_fields)
+    return None
+
+
+def format_validation_error(path: Path, model: type[BaseModel], error: ValidationError) -> str:
+    lines = []
+    for e in error.errors():
+        loc = tuple(e["loc"])
+        where = ".".join(str(p) for p in loc) or "(top level)"
+        if e["type"] == "extra_forbidden":
+            allowed = _allowed_fields(model, loc)
+            hint = f" (allowed: {', '.join(allowed)})" if allowed else ""
+            lines.append(f"{path}: {where}: unknown key{hint}")
+        elif e["type"] == "missing":
+            lines.append(f"{path}: {where}: required field is missing")
+        else:
+            got = e.get("input")
+            got_text = "" if isinstance(got, dict | list) else f" (got {got!r})"
+            lines.append(f"{path}: {where}: {e['msg']}{got_text}")
+    return "\n".join(lines)
+
+
+def load_yaml(path: Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise ConfigError(f"{path}: malformed YAML{where}: {problem}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of keys at the top level, got {type(data).__name__}")
+    return data
+
+
+def _load(path: Path, model: type[_Model]) -> Any:
+    data = load_yaml(path)
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(Path(path), model, exc)) from exc
+
+
+def load_protocol(path: Path) -> Protocol:
+    result: Protocol = _load(path, Protocol)
+    return result
+
+
+def load_rig(path: Path) -> Rig:
+    result: Rig = _load(path, Rig)
+    return result
+
+
+def json_schemas() -> dict[str, Any]:
+    return {"protocol": Protocol.model_json_schema(), "rig": Rig.model_json_schema()}

@@ -1,0 +1,106 @@
+"""Builders of the recorded messages, as plain dicts in the shape of their ROS 2 definitions."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from drivers.geometry import RigidTransform
+from drivers.interfaces import ChannelFrame, LaserPulse, PoseSample
+from hil.tracking.detection import Detection
+
+BASE_FRAME = "base"
+TOOL_TIP_FRAME = "tool_tip"
+PROBE_FRAME = "probe"
+
+
+def stamp(t_ns: int) -> dict[str, int]:
+    sec, nanosec = divmod(int(t_ns), 1_000_000_000)
+    return {"sec": sec, "nanosec": nanosec}
+
+
+def header(t_ns: int, frame_id: str) -> dict[str, Any]:
+    return {"stamp": stamp(t_ns), "frame_id": frame_id}
+
+
+def transform_stamped(t_ns: int, parent: str, child: str, transform: RigidTransform) -> dict[str, Any]:
+    tx, ty, tz = (float(v) for v in transform.translation_m)
+    qx, qy, qz, qw = (float(v) for v in transform.quaternion_xyzw())
+    return {
+        "header": header(t_ns, parent),
+        "child_frame_id": child,
+        "transform": {
+            "translation": {"x": tx, "y": ty, "z": tz},
+            "rotation": {"x": qx, "y": qy, "z": qz, "w": qw},
+        },
+    }
+
+
+def tf_tool_tip(sample: PoseSample) -> dict[str, Any]:
+    transform = RigidTransform.from_rotation_vector(sample.pose.position_m, sample.pose[3:6])
+    return {"transforms": [transform_stamped(sample.t_ns, BASE_FRAME, TOOL_TIP_FRAME, transform)]}
+
+
+def tf_static_probe(t_ns: int, probe_in_base: RigidTransform) -> dict[str, Any]:
+    return {"transforms": [transform_stamped(t_ns, BASE_FRAME, PROBE_FRAME, probe_in_base)]}
+
+
+def channel_image(frame: ChannelFrame, pulse_t_ns: int) -> dict[str, Any]:
+    samples = np.ascontiguousarray(frame.samples, dtype="<i2")
+    height, width = samples.shape
+    return {
+        "header": header(pulse_t_ns, PROBE_FRAME),
+        "height": height,
+        "width": width,
+        "encoding": "16SC1",
+        "is_bigendian": 0,
+        "step": 2 * width,
+        "data": samples.tobytes(),
+    }
+
+
+def frame_info(frame: ChannelFrame, pulse_t_ns: int) -> dict[str, Any]:
+    return {
+        "header": header(pulse_t_ns, PROBE_FRAME),
+        "frame_counter": frame.frame_counter,
+        "pulse_id": frame.pulse_id,
+        "scanner_stamp_ns": frame.t_ns,
+        "fs_hz": frame.fs_hz,
+        "sound_speed_m_s": frame.sound_speed_m_s,
+        "element_pitch_m": frame.element_pitch_m,
+        "t0_s": frame.t0_s,
+        "n_samples": frame.n_samples,
+        "n_channels": frame.n_channels,
+    }
+
+
+def laser_pulse(pulse: LaserPulse) -> dict[str, Any]:
+    return {
+        "header": header(pulse.t_ns, "laser"),
+        "pulse_id": pulse.pulse_id,
+        "energy_mj": float(pulse.energy_mj) if pulse.energy_mj is not None else math.nan,
+    }
+
+
+def detections(t_ns: int, frame_sequence: int, detector: str, found: list[Detection]) -> dict[str, Any]:
+    return {
+        "header": header(t_ns, PROBE_FRAME),
+        "frame_sequence": frame_sequence,
+        "detector": detector,
+        "detections": [
+            {"label": d.label, "lateral_m": float(d.lateral_m), "axial_m": float(d.axial_m),
+             "score": float(d.score), "amplitude": float(d.amplitude)}
+            for d in found
+        ],
+    }
+
+
+def event(t_ns: int, level: str, code: str, text: str) -> dict[str, Any]:
+    return {"header": header(t_ns, ""), "level": level, "code": code, "text": text}
+
+
+def point_stamped(t_ns: int, frame_id: str, xyz_m: tuple[float, float, float]) -> dict[str, Any]:
+    x, y, z = (float(v) for v in xyz_m)
+    return {"header": header(t_ns, frame_id), "point": {"x": x, "y": y, "z": z}}

@@ -1,0 +1,146 @@
+"""One `hil run`, from checked inputs to a finished recording and its report.
+
+`prepare_run` does every check that needs no device (files, calibration, detector, preflight of
+the planned path, the output folder), so bad input exits 2 before anything connects.
+`execute_run` builds the rig, runs, always finishes the recording, then scores it from the file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from hil import __version__
+from hil.calibration_file import ProbeCalibration, load_calibration, nominal_calibration
+from hil.config import ConfigError, Protocol, Rig
+from hil.plan import PreflightError, plan_sweep, preflight
+from hil.recording.writer import Recorder
+from hil.rig import build_devices
+from hil.runner import RunContext, Runner, RunStats
+from hil.scoring import score_recording, write_report
+from hil.tracking.detection import Detector
+from hil.tracking.registry import make_detector
+from hil.tracking.tracker import Tracker
+
+
+@dataclass(frozen=True)
+class RunRequest:
+    protocol_path: Path
+    protocol: Protocol
+    rig_path: Path
+    rig: Rig
+    calibration_path: Path | None
+    out_dir: Path
+    seed: int | None
+    realtime: bool
+
+
+@dataclass
+class PreparedRun:
+    request: RunRequest
+    calibration: ProbeCalibration
+    detector: Detector
+    seed: int | None
+
+
+@dataclass
+class RunResult:
+    out_dir: Path
+    cause: str | None
+    report: dict[str, Any]
+    stats: RunStats
+    wall_s: float
+
+
+def prepare_run(req: RunRequest) -> PreparedRun:
+    protocol, rig = req.protocol, req.rig
+    cal_path = req.calibration_path
+    if cal_path is None and protocol.calibration:
+        cal_path = (req.protocol_path.parent / protocol.calibration).resolve()
+    calibration = load_calibration(cal_path, rig, protocol) if cal_path else nominal_calibration(rig)
+    detector = make_detector(protocol.tracking.detector)
+    try:
+        preflight(protocol, rig, plan_sweep(protocol, rig, calibration.probe_in_base))
+    except PreflightError as exc:
+        raise ConfigError(f"{req.protocol_path}: preflight refused the protocol on rig {rig.name!r}: {exc}") from exc
+    if (req.out_dir / "recording.mcap").exists():
+        raise ConfigError(f"{req.out_dir / 'recording.mcap'}: already exists; choose another --out (nothing is "
+                          "overwritten)")
+    if req.seed is not None and rig.kind != "sim":
+        raise ConfigError("--seed: only a simulated rig takes a seed")
+    seed = req.seed if req.seed is not None else (rig.sim.seed if rig.sim else None)
+    return PreparedRun(req, calibration, detector, seed)
+
+
+def execute_run(prep: PreparedRun, console: Console | None = None) -> RunResult:
+    req = prep.request
+    req.out_dir.mkdir(parents=True, exist_ok=True)
+    mcap_path = req.out_dir / "recording.mcap"
+    wall0 = time.perf_counter()
+    devices = build_devices(req.rig, req.protocol, realtime=req.realtime, seed=prep.seed,
+                            scanner_lag_ns=int(round(prep.calibration.lag_ms * 1e6)))
+    recorder = Recorder(mcap_path)
+    context = RunContext(
+        protocol_text=req.protocol_path.read_text(), rig_text=req.rig_path.read_text(), mode=req.rig.kind,
+        seed=prep.seed, software_version=__version__, detector=prep.detector.name,
+        model_checksum=getattr(prep.detector, "checksum", ""), calibration=prep.calibration.metadata(),
+    )
+    tracker = Tracker(prep.detector, req.protocol.tracking)
+    with _progress_bar(console) as progress:
+        runner = Runner(req.protocol, req.rig, devices, tracker, recorder, prep.calibration.probe_in_base, context,
+                        progress=progress)
+        if prep.calibration.source == "nominal":
+            runner.event("warning", "no_calibration", "no calibration given: using the rig's nominal probe pose")
+        try:
+            cause = runner.run()
+        finally:
+            recorder.close()
+    report = score_recording(mcap_path)
+    report.update({
+        "outcome": "aborted" if cause else "complete", "cause": cause, "protocol": req.protocol.name,
+        "rig": req.rig.name, "seed": prep.seed, "calibration": prep.calibration.source,
+        "recording": str(mcap_path), "recording_sha256": _sha256(mcap_path),
+        "dropped_frames": runner.stats.dropped_frames, "frames_without_pulse": runner.stats.frames_without_pulse,
+        "detect_ms_median": _median_ms(runner.stats.detect_s),
+    })
+    write_report(req.out_dir / "report.json", report)
+    return RunResult(req.out_dir, cause, report, runner.stats, time.perf_counter() - wall0)
+
+
+@contextlib.contextmanager
+def _progress_bar(console: Console | None) -> Iterator[Callable[[RunStats, float], None] | None]:
+    if console is None:
+        yield None
+        return
+    columns = (TextColumn("[bold]sweeping"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+               TextColumn("{task.fields[info]}"), TimeElapsedColumn())
+    with Progress(*columns, console=console, transient=True) as bar:
+        task = bar.add_task("sweep", total=1.0, info="")
+
+        def update(stats: RunStats, done: float) -> None:
+            bar.update(task, completed=done, info=f"{stats.frames} frames, {stats.valid} valid")
+
+        yield update
+
+
+def _median_ms(values: list[float]) -> float | None:
+    if not values:
+        return None
+    s = sorted(values)
+    return round(1000.0 * s[len(s) // 2], 3)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

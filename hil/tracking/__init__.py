@@ -1,0 +1,1 @@
+"""Tracking: detector -> selection -> validity, each replaceable."""

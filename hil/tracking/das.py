@@ -1,0 +1,393 @@
+"""Delay-and-sum baseline: beamform the channel data, pick the brightest well-separated blobs.
+
+Why two stages: an image fine enough to place a tip to a tenth of a millimetre over the whole
+90 x 110 mm field would cost a second per frame. The coarse stage beamforms the whole field on
+a 0.5 mm grid through a precomputed sparse delay matrix; the fine stage re-images only a few
+millimetres around each candidate, on a 0.2 mm grid with interpolated delays.
+
+Both stages are coherent, on baseband IQ: the band-passed analytic signal is demodulated by a
+carrier bin once per frame, a delay picks a baseband sample (nearest in the coarse stage, linear
+in the fine one) and the carrier phase of the exact delay is restored per element. Summing
+envelopes instead (incoherent) would tolerate a coarser grid, but its image of one source is a
+fan of caustics at 10-20 % of the peak that buries any weaker second source.
+
+Where a detection is placed: a uniformly heated sphere of diameter d sends one pulse from each
+edge, so its one-way image is a ring of radius d / 2 of which the aperture sees the near and far
+arcs: two blobs d / 2 in front of and behind the centre. The detection is the energy centroid
+of everything above a fraction of the local maximum in the window, which lands on the centre,
+not on whichever edge happens to be brighter.
+
+Score = contrast term x coherence term. Contrast: the candidate's height over the coarse
+image's background, z = (peak - median) / (1.4826 MAD), mapped through x^2 / (x^2 + k^2) with
+x = max(z - z0, 0); it keeps rising, so a stronger source outranks a weaker one. Coherence: the
+coherence factor |sum z_i| / sum |z_i| at the fine image's maximum, near 1 for a waveform that
+follows a point's arrival curve, about 0.25-0.4 for the best noise peak of a frame and for
+sidelobes and grating lobes; mapped linearly from `score_coherence`. Pure noise scores below
+0.05; a tip at the study's lowest SNR (-5 dB) above 0.99.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+import scipy.fft
+import scipy.sparse
+
+from drivers.interfaces import ChannelFrame
+from hil.tracking.amplitude import DEFAULT_CENTRE_FREQUENCY_HZ, signal_amplitude
+from hil.tracking.detection import Detection
+
+__all__ = ["DasConfig", "DasImage", "DelayAndSumDetector", "bench"]
+
+_PHASE_TABLE_SIZE = 4096            # carrier phase lookup: 0.09 degree steps
+
+
+@dataclass(frozen=True)
+class DasConfig:
+    """Grid, filter and peak-picking settings; the defaults suit the P4-2v at 10-120 mm."""
+
+    lateral_range_m: tuple[float, float] = (-45e-3, 45e-3)
+    axial_range_m: tuple[float, float] = (10e-3, 120e-3)
+    coarse_step_m: tuple[float, float] = (0.5e-3, 0.5e-3)          # (lateral, axial)
+    refine_half_width_m: tuple[float, float] = (2.5e-3, 3.0e-3)    # (lateral, axial), at least
+    screen_points: tuple[int, int] = (9, 11)                       # (lateral, axial)
+    refine_points: tuple[int, int] = (25, 31)                      # (lateral, axial)
+    centre_frequency_hz: float = DEFAULT_CENTRE_FREQUENCY_HZ
+    fractional_bandwidth: float = 0.74        # of the matched band-pass before demodulation
+    max_detections: int = 3
+    max_candidates: int = 8                   # coarse peaks screened per frame, strongest first
+    min_separation_m: float = 5e-3
+    min_contrast: float = 5.0                 # robust z a coarse peak needs to be screened at all
+    relative_threshold: float = 0.03          # of the strongest peak's height over background
+    min_coherence: float = 0.3                # below it a candidate is a lobe or noise: dropped
+    centroid_fraction: float = 0.3            # pixels above this fraction of the local max count
+    score_z0: float = 3.0
+    score_k: float = 5.0
+    score_coherence: tuple[float, float] = (0.3, 0.7)   # coherence mapped linearly onto 0..1
+
+    def __post_init__(self) -> None:
+        if self.max_detections < 1 or self.max_candidates < self.max_detections:
+            raise ValueError("need max_candidates >= max_detections >= 1")
+        if min(self.coarse_step_m) <= 0 or min(*self.screen_points, *self.refine_points) < 3:
+            raise ValueError("coarse steps must be positive and patches at least 3 x 3")
+        (x0, x1), (z0, z1) = self.lateral_range_m, self.axial_range_m
+        if not (x0 < x1 and 0 <= z0 < z1):
+            raise ValueError("empty image grid")
+        if not self.score_coherence[0] < self.score_coherence[1]:
+            raise ValueError("score_coherence must be increasing")
+
+
+@dataclass(frozen=True)
+class DasImage:
+    """The coarse beamformed envelope (axial rows, lateral columns) and its axes, for display."""
+
+    image: npt.NDArray[np.float32]
+    lateral_m: npt.NDArray[np.float64]
+    axial_m: npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class _Acquisition:
+    """What the delays depend on; frames that share it share delay tables."""
+
+    fs_hz: float
+    sound_speed_m_s: float
+    element_pitch_m: float
+    t0_s: float
+    n_samples: int
+    n_channels: int
+
+    @classmethod
+    def of(cls, frame: ChannelFrame) -> _Acquisition:
+        return cls(frame.fs_hz, frame.sound_speed_m_s, frame.element_pitch_m, frame.t0_s,
+                   frame.n_samples, frame.n_channels)
+
+    @property
+    def element_lateral_m(self) -> npt.NDArray[np.float64]:
+        index = np.arange(self.n_channels, dtype=np.float64)
+        return (index - (self.n_channels - 1) / 2) * self.element_pitch_m
+
+
+@dataclass(frozen=True)
+class _Tables:
+    acq: _Acquisition
+    lateral_m: npt.NDArray[np.float64]
+    axial_m: npt.NDArray[np.float64]
+    # (pixels, samples * channels): at each element's nearest sample, the carrier phase of the
+    # exact delay
+    coarse: scipy.sparse.csr_matrix
+    band: npt.NDArray[np.complex64]            # matched band-pass over the rfft bins, times 2
+    carrier_bin: int                           # the spectrum is shifted down by this many bins
+
+
+class DelayAndSumDetector:
+    """One-way delay-and-sum beamformer with blob peak picking (`Detector`, name "das")."""
+
+    name = "das"
+
+    def __init__(self, config: DasConfig | None = None, cache_size: int = 2) -> None:
+        self.config = config or DasConfig()
+        self._cache_size = cache_size            # a coarse table is about 30 MB
+        self._tables: OrderedDict[_Acquisition, _Tables] = OrderedDict()
+        self._lock = threading.Lock()
+        angle = 2 * np.pi * np.arange(_PHASE_TABLE_SIZE) / _PHASE_TABLE_SIZE
+        self._phase = np.exp(1j * angle).astype(np.complex64)
+
+    # -- tables ------------------------------------------------------------------------------
+
+    def _tables_for(self, acq: _Acquisition) -> _Tables:
+        with self._lock:
+            hit = self._tables.get(acq)
+            if hit is not None:
+                self._tables.move_to_end(acq)
+                return hit
+        tables = self._build_tables(acq)
+        with self._lock:
+            self._tables[acq] = tables
+            while len(self._tables) > self._cache_size:
+                self._tables.popitem(last=False)
+        return tables
+
+    def _build_tables(self, acq: _Acquisition) -> _Tables:
+        cfg = self.config
+        (x0, x1), (z0, z1) = cfg.lateral_range_m, cfg.axial_range_m
+        dx, dz = cfg.coarse_step_m
+        lateral = x0 + dx * np.arange(math.floor((x1 - x0) / dx + 1e-9) + 1, dtype=np.float64)
+        axial = z0 + dz * np.arange(math.floor((z1 - z0) / dz + 1e-9) + 1, dtype=np.float64)
+        m = acq.n_samples // 2 + 1
+        carrier_bin = min(round(cfg.centre_frequency_hz * acq.n_samples / acq.fs_hz), m - 1)
+        xe = acq.element_lateral_m
+        cols, vals = [], []
+        counts = np.zeros(axial.size * lateral.size, dtype=np.int64)
+        for iz, z in enumerate(axial):                 # row by row: bounded memory while building
+            s = (np.hypot(lateral[:, None] - xe[None, :], z) / acq.sound_speed_m_s - acq.t0_s) * acq.fs_hz
+            near = np.rint(s).astype(np.int64)
+            valid = (near >= 0) & (near < acq.n_samples)
+            counts[iz * lateral.size : (iz + 1) * lateral.size] = valid.sum(axis=1)
+            cols.append((near * acq.n_channels + np.arange(acq.n_channels))[valid].astype(np.int32))
+            turns = (s[valid] * (carrier_bin / acq.n_samples)) % 1.0
+            vals.append(np.exp(2j * np.pi * turns).astype(np.complex64))
+        indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        coarse = scipy.sparse.csr_matrix(
+            (np.concatenate(vals), np.concatenate(cols), indptr),
+            shape=(counts.size, acq.n_samples * acq.n_channels),
+        )
+        coarse.sort_indices()                 # memory order within a row: about 10 % faster
+        freqs = np.fft.rfftfreq(acq.n_samples, 1 / acq.fs_hz)
+        sigma_f = cfg.fractional_bandwidth * cfg.centre_frequency_hz / (2 * math.sqrt(2 * math.log(2)))
+        band = 2 * np.exp(-0.5 * ((freqs - cfg.centre_frequency_hz) / sigma_f) ** 2)
+        band[0] = 0.0
+        return _Tables(acq, lateral, axial, coarse, band.astype(np.complex64), carrier_bin)
+
+    # -- stages ------------------------------------------------------------------------------
+
+    def _baseband(self, frame: ChannelFrame, t: _Tables) -> npt.NDArray[np.complex64]:
+        """Band-passed analytic signal, demodulated by the carrier bin; two zero rows after it."""
+        n = frame.n_samples
+        spectrum = scipy.fft.rfft(frame.samples.astype(np.float32), axis=0, workers=1)
+        spectrum *= t.band[:, None]
+        shifted = np.zeros((n + 2, frame.n_channels), dtype=np.complex64)
+        k, m = t.carrier_bin, spectrum.shape[0]
+        # bins k..m-1 go to 0..m-1-k (positive baseband), bins 1..k-1 wrap to n-k+1..n-1
+        shifted[: m - k] = spectrum[k:]
+        shifted[n - k + 1 : n] = spectrum[1:k]
+        shifted[:n] = scipy.fft.ifft(shifted[:n], axis=0, workers=1, overwrite_x=True)
+        return shifted
+
+    def image(self, frame: ChannelFrame) -> DasImage:
+        """The coarse beamformed envelope the candidates are picked from."""
+        t = self._tables_for(_Acquisition.of(frame))
+        return DasImage(self._coarse(self._baseband(frame, t), t), t.lateral_m, t.axial_m)
+
+    def _coarse(self, iq: npt.NDArray[np.complex64], t: _Tables) -> npt.NDArray[np.float32]:
+        summed = np.asarray(t.coarse @ iq[: t.acq.n_samples].reshape(-1))
+        img: npt.NDArray[np.float32] = np.abs(summed).astype(np.float32)
+        return img.reshape(t.axial_m.size, t.lateral_m.size)
+
+    def _candidates(self, img: npt.NDArray[np.float32], t: _Tables) -> list[tuple[float, float, float]]:
+        """(lateral, axial, z) of well-separated local maxima, strongest first."""
+        cfg = self.config
+        sample = img[::2, ::2]                 # the background statistics need no more
+        med = float(np.median(sample))
+        spread = 1.4826 * float(np.median(np.abs(sample - med)))
+        height = img - med
+        top = float(height.max())
+        if top <= 0:
+            return []
+        spread = max(spread, 1e-9 * top)
+        floor = max(cfg.min_contrast * spread, cfg.relative_threshold * top)
+        rows, cols = height.shape
+        padded = np.pad(height, 1, constant_values=-np.inf)
+        is_peak = height > floor
+        for di in (0, 1, 2):                   # 3 x 3 local maxima; separation is enforced below
+            for dj in (0, 1, 2):
+                if (di, dj) != (1, 1):
+                    is_peak &= height >= padded[di : di + rows, dj : dj + cols]
+        iz, ix = np.nonzero(is_peak)
+        order = np.argsort(-height[iz, ix], kind="stable")
+        picked: list[tuple[float, float, float]] = []
+        for j in order:
+            x, z = float(t.lateral_m[ix[j]]), float(t.axial_m[iz[j]])
+            if all(math.hypot(x - px, z - pz) >= cfg.min_separation_m for px, pz, _ in picked):
+                picked.append((x, z, float(height[iz[j], ix[j]]) / spread))
+                if len(picked) == cfg.max_candidates:
+                    break
+        return picked
+
+    def _screen(
+        self, iq: npt.NDArray[np.complex64], t: _Tables, lateral_m: float, axial_m: float
+    ) -> tuple[float, float] | None:
+        """A cheap coherent patch around a coarse peak: its centroid, or None for a lobe or noise.
+
+        The coarse peak may sit on a sidelobe, a grating lobe or a noise speckle; what tells
+        them from a source is the coherence at the patch's brightest pixel.
+        """
+        img, lat, ax, coherence = self._patch(iq, t, lateral_m, axial_m, self.config.screen_points)
+        if coherence < self.config.min_coherence:
+            return None
+        return self._centroid(img, lat, ax)
+
+    def _refine(
+        self, iq: npt.NDArray[np.complex64], t: _Tables, lateral_m: float, axial_m: float
+    ) -> tuple[float, float, float]:
+        """(lateral, axial, coherence): the fine patch's energy centroid around a screened point."""
+        img, lat, ax, coherence = self._patch(iq, t, lateral_m, axial_m, self.config.refine_points)
+        x, z = self._centroid(img, lat, ax)
+        return x, z, coherence
+
+    def _centroid(
+        self, img: npt.NDArray[np.float32], lat: npt.NDArray[np.float64], ax: npt.NDArray[np.float64]
+    ) -> tuple[float, float]:
+        """Energy centroid above `centroid_fraction` of the patch maximum: both edge arcs count."""
+        peak = float(img.max())
+        w = np.square(img.astype(np.float64)) - (self.config.centroid_fraction * peak) ** 2
+        np.maximum(w, 0, out=w)
+        total = float(w.sum())
+        if total <= 0:
+            return float(lat[lat.size // 2]), float(ax[ax.size // 2])
+        return float(w.sum(axis=0) @ lat) / total, float(w.sum(axis=1) @ ax) / total
+
+    def _patch(
+        self,
+        iq: npt.NDArray[np.complex64],
+        t: _Tables,
+        lateral_m: float,
+        axial_m: float,
+        points: tuple[int, int],
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float64], npt.NDArray[np.float64], float]:
+        """Coherent image of a window around a point, its axes, and the coherence at its maximum."""
+        cfg, acq = self.config, t.acq
+        n_x, n_z = points
+        wavelength = acq.sound_speed_m_s / cfg.centre_frequency_hz
+        aperture = acq.n_channels * acq.element_pitch_m
+        # The lateral window follows the lateral resolution, which coarsens with range.
+        reach = 1.5 * wavelength * math.hypot(lateral_m, axial_m) / aperture
+        half_x = max(cfg.refine_half_width_m[0], reach)
+        half_z = cfg.refine_half_width_m[1]
+        lat = lateral_m + np.linspace(-half_x, half_x, n_x)
+        ax = np.maximum(axial_m + np.linspace(-half_z, half_z, n_z), 1e-4)
+        xe = acq.element_lateral_m.astype(np.float32)
+        dx2 = np.square(lat.astype(np.float32)[:, None] - xe[None, :])           # (x, ch)
+        z2 = np.square(ax.astype(np.float32))                                    # (z,)
+        s = np.sqrt(z2[:, None, None] + dx2[None, :, :])                          # (z, x, ch) metres
+        s *= np.float32(acq.fs_hz / acq.sound_speed_m_s)
+        s -= np.float32(acq.t0_s * acq.fs_hz)                                     # samples
+        i0 = s.astype(np.int32)                                                   # floor where s >= 0
+        frac = s - i0
+        i0[(s < 0) | (i0 >= acq.n_samples - 1)] = acq.n_samples                  # the zero rows
+        idx = i0 * acq.n_channels + np.arange(acq.n_channels, dtype=np.int32)
+        flat = iq.reshape(-1)
+        a = flat[idx]
+        b = flat[idx + acq.n_channels]
+        b -= a
+        b *= frac
+        a += b                                                                    # baseband at s
+        turns = s * np.float32(t.carrier_bin / acq.n_samples * _PHASE_TABLE_SIZE)
+        a *= self._phase[turns.astype(np.int64) & (_PHASE_TABLE_SIZE - 1)]        # carrier back
+        img = np.abs(a.sum(axis=2))
+        iz, ix = np.unravel_index(int(np.argmax(img)), img.shape)
+        magnitude_sum = float(np.abs(a[iz, ix]).sum())
+        coherence = float(img[iz, ix]) / magnitude_sum if magnitude_sum > 0 else 0.0
+        return img.astype(np.float32), lat, ax, coherence
+
+    def _score(self, contrast: float, coherence: float) -> float:
+        """Contrast says a blob stands out of the background; coherence says it is a focused point."""
+        cfg = self.config
+        excess = max(contrast - cfg.score_z0, 0.0)
+        from_contrast = excess * excess / (excess * excess + cfg.score_k * cfg.score_k)
+        lo, hi = cfg.score_coherence
+        from_coherence = min(max((coherence - lo) / (hi - lo), 0.0), 1.0)
+        return from_contrast * from_coherence
+
+    # -- Detector ----------------------------------------------------------------------------
+
+    def detect(self, frame: ChannelFrame) -> list[Detection]:
+        cfg = self.config
+        t = self._tables_for(_Acquisition.of(frame))
+        iq = self._baseband(frame, t)
+        detections: list[Detection] = []
+        near = cfg.min_separation_m / 2
+
+        def taken(x: float, z: float) -> bool:
+            return any(math.hypot(x - d.lateral_m, z - d.axial_m) < near for d in detections)
+
+        for x, z, contrast in self._candidates(self._coarse(iq, t), t):
+            screened = self._screen(iq, t, x, z)
+            if screened is None or taken(*screened):
+                continue           # a lobe, noise, or a stronger blob's flank leading back to it
+            fx, fz, coherence = self._refine(iq, t, *screened)
+            if taken(fx, fz):
+                continue
+            amplitude = signal_amplitude(frame, fx, fz, centre_frequency_hz=cfg.centre_frequency_hz)
+            detections.append(Detection("source", fx, fz, self._score(contrast, coherence), amplitude))
+            if len(detections) == cfg.max_detections:
+                break
+        return detections
+
+
+def bench(n_frames: int = 200, seed: int = 0) -> dict[str, float]:
+    """ms per frame and median absolute errors on 1.5 mm sources, 20-60 mm deep, ±25 mm, SNR -5..2."""
+    from sim_backends.acoustics import ProbeGeometry, Sphere, render_frame
+
+    geometry = ProbeGeometry()
+    rng = np.random.default_rng(seed)
+    det = DelayAndSumDetector()
+    frames, truth = [], []
+    for k in range(n_frames):
+        x, z = float(rng.uniform(-25e-3, 25e-3)), float(rng.uniform(20e-3, 60e-3))
+        c = 1540.0
+        samples = render_frame(geometry, [Sphere(x, z, 1.5e-3, float(rng.uniform(0.7, 1.1)))], c,
+                               float(rng.uniform(-5, 2)), rng)
+        frames.append(ChannelFrame(samples, geometry.fs_hz, c, geometry.pitch_m, 0.0, k, k, 0))
+        truth.append((x, z))
+    det.detect(frames[0])
+    elapsed, err_x, err_z, found = [], [], [], 0
+    for frame, (x, z) in zip(frames, truth, strict=True):
+        t0 = time.perf_counter()
+        dets = det.detect(frame)
+        elapsed.append(time.perf_counter() - t0)
+        if dets:
+            best = max(dets, key=lambda d: d.score)
+            found += 1
+            err_x.append(abs(best.lateral_m - x))
+            err_z.append(abs(best.axial_m - z))
+    return {
+        "ms_per_frame_median": 1e3 * float(np.median(elapsed)),
+        "ms_per_frame_p95": 1e3 * float(np.percentile(elapsed, 95)),
+        "found_fraction": found / n_frames,
+        "lateral_mae_median_mm": 1e3 * float(np.median(err_x)) if err_x else math.nan,
+        "axial_mae_median_mm": 1e3 * float(np.median(err_z)) if err_z else math.nan,
+        "lateral_err_p95_mm": 1e3 * float(np.percentile(err_x, 95)) if err_x else math.nan,
+        "axial_err_p95_mm": 1e3 * float(np.percentile(err_z, 95)) if err_z else math.nan,
+    }
+
+
+if __name__ == "__main__":
+    for key, value in bench().items():
+        print(f"{key:24s} {value:8.3f}")

@@ -1,0 +1,544 @@
+"""Analytic photoacoustic forward model of a P4-2v phased array: raw channel data from a scene.
+
+Why analytic and not k-Wave: the training set (20,000 frames) and the live simulated scanner
+need about a thousand frames per second on one core, and for a homogeneous medium the physics
+that matters to a detector has a closed form. Each absorber contributes, on each element, one
+short waveform whose shape depends only on its diameter and the sound speed; so the waveform is
+computed once on a finely oversampled grid (a template), and a frame is rendered by looking the
+template up in a window around each arrival, never by convolving whole traces.
+
+Physics, per absorber and element (probe frame: x lateral, y elevation, z axial; element i at
+x_i = (i - (n - 1) / 2) * pitch, y = z = 0; sample n at t0_s + n / fs after the pulse):
+
+- one-way time of flight R / c from the absorber's centre to the element (R in 3-D, so an
+  elevation offset also lengthens the path and bends the waveform);
+- the N-shaped pressure pulse of a uniformly heated sphere of diameter d, p ∝ (R - c t) for
+  |R - c t| < d / 2: its two edges are step discontinuities, so the received waveform is a pulse
+  at each edge, ±d / 2 around the centre's arrival (the label is the centre, not an edge);
+- convolved with the transducer impulse response, a Gaussian-windowed cosine at the centre
+  frequency with the given -6 dB fractional bandwidth;
+- element directivity of a 0.25 mm wide element in the lateral plane, sinc(w sin θ / λ) · cos θ
+  (cos θ: obliquity of a soft baffle);
+- spherical spreading, reference_distance_m / R;
+- the elevation beam profile, a Gaussian in the elevation offset whose width follows the
+  elevation lens: it converges from the 14 mm elevation aperture to the 60 mm elevation focus
+  (geometric term) and never drops below the diffraction width 1.02 λ z / aperture;
+- Gaussian noise as k-Wave's addNoise (mode 'rms', its default): per frame, noise std = rms of
+  the frame's noiseless signal / 10^(SNR / 20), white, float32; drawn by indexing a table of
+  65,536 normal quantiles with 16 random bits (numpy's float32 ziggurat alone would cost more
+  than the whole frame budget), so it is Gaussian to 16-bit resolution and ends at 4.33 sigma;
+  an optional probe noise floor adds electronic noise that is there even without signal;
+- ADC: counts = signal * adc_counts_per_unit, rounded, clipped to the signed 14-bit range,
+  stored as int16.
+
+A reflection artifact follows the method the study cites: the waveform a source at the
+reflector would send, delayed by the extra path (by default the source-reflector Euclidean
+distance); its label is where its apex appears, (reflector lateral, reflector axial + shift).
+
+Amplitude convention: a template's peak is 1, so `amplitude` is the peak of the received
+waveform of an on-axis, in-plane absorber at `reference_distance_m`, independent of diameter;
+amplitudes of sources, artifacts and clutter compare directly (Table I's scaling factors).
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+from scipy.special import ndtri
+
+__all__ = [
+    "Absorber",
+    "ProbeGeometry",
+    "ReflectionArtifact",
+    "Scene",
+    "Sphere",
+    "bench_render",
+    "random_scene",
+    "render_frame",
+    "render_frames",
+    "render_signal",
+]
+
+FloatArray = npt.NDArray[np.float32]
+
+# Fine-grid oversampling of a template relative to fs: a nearest lookup is then off by at most
+# 1/128 sample (a 0.8 degree phase error at 2.7 MHz), far below what interpolation would buy.
+_OVERSAMPLE = 64
+# Impulse response support, in standard deviations of its Gaussian window (the tail beyond 4
+# sigma is below 4e-4 of the peak).
+_IR_SUPPORT_SIGMAS = 4.0
+# Frames rendered together: large enough to amortise Python overhead, small enough that the
+# float32 work buffer (about 270 kB per frame) stays in cache-friendly territory.
+_CHUNK_FRAMES = 32
+
+
+@dataclass(frozen=True)
+class ProbeGeometry:
+    """The probe and acquisition that shape every frame; defaults are the Verasonics P4-2v.
+
+    Elevation numbers are P4-2v-like rather than datasheet values (Verasonics does not publish
+    the lens): a 14 mm elevation aperture focused at 60 mm gives a slice (FWHM of the one-way
+    profile, at 1540 m/s) of 5.6 mm at 20 mm depth, 2.5 mm at the focus and 9.6 mm at 120 mm.
+    """
+
+    n_elements: int = 64
+    pitch_m: float = 0.3e-3
+    element_width_m: float = 0.25e-3
+    fs_hz: float = 11.88e6
+    n_samples: int = 1024
+    centre_frequency_hz: float = 2.7e6
+    fractional_bandwidth: float = 0.74           # -6 dB, of the centre frequency
+    elevation_aperture_m: float = 14e-3
+    elevation_focus_m: float = 60e-3
+    reference_distance_m: float = 40e-3           # where an amplitude-1 absorber peaks at 1
+    adc_counts_per_unit: float = 2000.0           # amplitude 1 at 40 mm -> 2000 counts
+    adc_bits: int = 14
+    noise_floor_counts: float = 0.0               # electronic noise std added to every frame
+
+    def __post_init__(self) -> None:
+        if self.n_elements < 1 or self.n_samples < 1:
+            raise ValueError("n_elements and n_samples must be positive")
+        if not (self.pitch_m > 0 and self.fs_hz > 0 and self.centre_frequency_hz > 0):
+            raise ValueError("pitch_m, fs_hz and centre_frequency_hz must be positive")
+        if not 0 < self.fractional_bandwidth < 2:
+            raise ValueError("fractional_bandwidth must lie in (0, 2)")
+        if not 2 <= self.adc_bits <= 16:
+            raise ValueError("adc_bits must lie in 2..16 (the output is int16)")
+
+    @property
+    def element_lateral_m(self) -> npt.NDArray[np.float64]:
+        index = np.arange(self.n_elements, dtype=np.float64)
+        return (index - (self.n_elements - 1) / 2) * self.pitch_m
+
+    @property
+    def aperture_m(self) -> float:
+        """Edge-to-edge width of the array: beyond half of it a waveform's apex is not recorded."""
+        return self.n_elements * self.pitch_m
+
+    @property
+    def adc_range_counts(self) -> tuple[int, int]:
+        half = 1 << (self.adc_bits - 1)
+        return -half, half - 1
+
+    @property
+    def impulse_sigma_s(self) -> float:
+        """Std of the impulse response's Gaussian window, from the -6 dB bandwidth."""
+        return math.sqrt(2 * math.log(2)) / (math.pi * self.fractional_bandwidth * self.centre_frequency_hz)
+
+    def elevation_sigma_m(
+        self, axial_m: npt.ArrayLike, sound_speed_m_s: npt.ArrayLike
+    ) -> npt.NDArray[np.float64]:
+        """Std of the Gaussian elevation profile at a depth: lens convergence plus diffraction."""
+        z = np.abs(np.asarray(axial_m, dtype=np.float64))
+        half_aperture = self.elevation_aperture_m / 2
+        geometric = half_aperture * np.abs(1 - z / self.elevation_focus_m) / 2   # edge taken as 2 sigma
+        wavelength = np.asarray(sound_speed_m_s, dtype=np.float64) / self.centre_frequency_hz
+        diffraction = 1.02 * wavelength * z / self.elevation_aperture_m / (2 * math.sqrt(2 * math.log(2)))
+        return np.maximum(np.hypot(geometric, diffraction), 1e-6)
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """A uniformly heated sphere: the tool tip (`source`) or a weak absorber (`clutter`)."""
+
+    lateral_m: float
+    axial_m: float
+    diameter_m: float = 1.5e-3
+    amplitude: float = 1.0
+    elevation_m: float = 0.0
+    kind: Literal["source", "clutter"] = "source"
+
+    def __post_init__(self) -> None:
+        if not self.diameter_m > 0:
+            raise ValueError("diameter_m must be positive")
+
+    @property
+    def label_m(self) -> tuple[float, float]:
+        """(lateral, axial) of the centre, the point a detector must report."""
+        return self.lateral_m, self.axial_m
+
+
+@dataclass(frozen=True)
+class ReflectionArtifact:
+    """A source's waveform re-emitted from a reflector, delayed by the extra path `shift_m`."""
+
+    lateral_m: float          # the reflector
+    axial_m: float
+    shift_m: float
+    diameter_m: float = 1.5e-3
+    amplitude: float = 0.2
+    elevation_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not self.diameter_m > 0:
+            raise ValueError("diameter_m must be positive")
+        if self.shift_m < 0:
+            raise ValueError("shift_m must be non-negative (a reflection only adds path)")
+
+    @classmethod
+    def from_reflector(
+        cls,
+        source: Sphere,
+        lateral_m: float,
+        axial_m: float,
+        amplitude: float,
+        elevation_m: float = 0.0,
+    ) -> ReflectionArtifact:
+        """The study's construction: shifted by the Euclidean source-reflector distance."""
+        shift = math.dist(
+            (source.lateral_m, source.elevation_m, source.axial_m), (lateral_m, elevation_m, axial_m)
+        )
+        return cls(lateral_m, axial_m, shift, source.diameter_m, amplitude, elevation_m)
+
+    @property
+    def label_m(self) -> tuple[float, float]:
+        """(lateral, axial) of the apex in the channel data: the reflector, pushed down by the shift."""
+        return self.lateral_m, self.axial_m + self.shift_m
+
+
+Absorber = Sphere | ReflectionArtifact
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Everything one frame depends on besides the probe and the random stream."""
+
+    absorbers: tuple[Absorber, ...]
+    sound_speed_m_s: float = 1540.0
+    snr_db: float | None = None        # None: noiseless (apart from the probe's noise floor)
+    t0_s: float = 0.0
+
+
+# ---------------------------------------------------------------------------------------------
+# Templates
+# ---------------------------------------------------------------------------------------------
+
+
+def _template_half_samples(duration_s: float, geometry: ProbeGeometry) -> int:
+    """Half-length of a template's support, in output samples, with one sample to spare."""
+    half_s = duration_s / 2 + _IR_SUPPORT_SIGMAS * geometry.impulse_sigma_s
+    return math.ceil(half_s * geometry.fs_hz) + 1
+
+
+@functools.lru_cache(maxsize=4096)
+def _template(duration_ns: int, fs_hz: float, f0_hz: float, fractional_bandwidth: float) -> FloatArray:
+    """Received waveform of a sphere whose N-pulse lasts `duration_ns` (= d / c), peak 1.
+
+    Keyed by the N-pulse duration rounded to 1 ns (0.0015 mm of diameter at 1540 m/s), so one
+    template serves every (d, c) pair with the same d / c. Centred on the centre's arrival; the
+    fine grid has `_OVERSAMPLE` points per output sample and spans ±(half + 1) samples so a
+    lookup never needs bounds checks.
+    """
+    geometry = ProbeGeometry(
+        fs_hz=fs_hz, centre_frequency_hz=f0_hz, fractional_bandwidth=fractional_bandwidth
+    )
+    duration_s = duration_ns * 1e-9
+    dt = 1.0 / (fs_hz * _OVERSAMPLE)
+    sigma = geometry.impulse_sigma_s
+    n_ir = math.ceil(_IR_SUPPORT_SIGMAS * sigma / dt)
+    t_ir = np.arange(-n_ir, n_ir + 1) * dt
+    impulse = np.exp(-0.5 * (t_ir / sigma) ** 2) * np.cos(2 * np.pi * f0_hz * t_ir)
+    n_half_pulse = max(round(duration_s / 2 / dt), 1)
+    tau = np.arange(-n_half_pulse, n_half_pulse + 1) * dt
+    pulse = -tau / (duration_s / 2)              # p ∝ (R - c t): compression first, then rarefaction
+    wave = np.convolve(pulse, impulse)           # centred: index n_half_pulse + n_ir is tau = 0
+    wave /= np.abs(wave).max()
+    half = _template_half_samples(duration_s, geometry) + 1
+    out = np.zeros(2 * half * _OVERSAMPLE + 1, dtype=np.float32)
+    centre = half * _OVERSAMPLE
+    start = centre - (n_half_pulse + n_ir)
+    out[start : start + wave.size] = wave
+    out.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=256)
+def _template_table(
+    keys: tuple[int, ...], fs_hz: float, f0_hz: float, fractional_bandwidth: float
+) -> tuple[FloatArray, int]:
+    """The templates of `keys` (sorted durations, ns) padded to one half-length: (table, half).
+
+    Cached by key set: a live simulation renders the same tip (one diameter, one sound speed)
+    frame after frame, so its table is built once.
+    """
+    geometry = ProbeGeometry(
+        fs_hz=fs_hz, centre_frequency_hz=f0_hz, fractional_bandwidth=fractional_bandwidth
+    )
+    half = _template_half_samples(keys[-1] * 1e-9, geometry)
+    width = 2 * (half + 1) * _OVERSAMPLE + 1
+    table = np.zeros((len(keys), width), dtype=np.float32)
+    for row, key in enumerate(keys):
+        tpl = _template(key, fs_hz, f0_hz, fractional_bandwidth)
+        pad = (width - tpl.size) // 2
+        table[row, pad : pad + tpl.size] = tpl
+    table.setflags(write=False)
+    return table, half
+
+
+# ---------------------------------------------------------------------------------------------
+# Rendering
+# ---------------------------------------------------------------------------------------------
+
+
+def _absorber_rows(scenes: Sequence[Scene]) -> tuple[npt.NDArray[np.float64], list[int]]:
+    """One row per absorber, ordered by its slot within its scene, and where each slot starts.
+
+    Columns: frame, lateral, elevation, axial, shift, diameter, amplitude, c, t0. Ordering by slot
+    makes each slot a contiguous block in which no two absorbers share a frame, so the scatter-add
+    into the frame buffer never sees a duplicate index.
+    """
+    by_slot: list[list[tuple[float, ...]]] = []
+    for f, scene in enumerate(scenes):
+        c, t0 = scene.sound_speed_m_s, scene.t0_s
+        for slot, a in enumerate(scene.absorbers):
+            shift = a.shift_m if isinstance(a, ReflectionArtifact) else 0.0
+            if slot == len(by_slot):
+                by_slot.append([])
+            by_slot[slot].append(
+                (f, a.lateral_m, a.elevation_m, a.axial_m, shift, a.diameter_m, a.amplitude, c, t0)
+            )
+    bounds = [0]
+    for rows in by_slot:
+        bounds.append(bounds[-1] + len(rows))
+    data = np.array([r for rows in by_slot for r in rows], dtype=np.float64).reshape(-1, 9)
+    return data, bounds
+
+
+def _render_signal_into(geometry: ProbeGeometry, scenes: Sequence[Scene], buf: FloatArray) -> None:
+    """Add the noiseless signal (in ADC counts, float) of `scenes` into `buf` (frames, rows, ch).
+
+    `buf` has `pad` spare rows before and after the recorded samples; windows that fall partly
+    or wholly outside the recording land there and are dropped with them.
+    """
+    data, bounds = _absorber_rows(scenes)
+    if data.shape[0] == 0:
+        return
+    lat, elev, axial, shift, diam, amp, c, t0 = (data[:, k : k + 1] for k in range(1, 9))
+    n_ch, n_rows = geometry.n_elements, buf.shape[1]
+    xe = geometry.element_lateral_m[None, :]
+    fs, f0 = geometry.fs_hz, geometry.centre_frequency_hz
+
+    dx = xe - lat
+    rho = np.sqrt(dx * dx + axial * axial)                           # in the lateral-axial plane
+    dist = np.sqrt(rho * rho + elev * elev)
+    arrival = ((dist + shift) / c - t0) * fs                         # samples, centre of the absorber
+    rho = np.maximum(rho, 1e-9)
+    cos_t = np.maximum(axial / rho, 0.0)                             # obliquity; nothing from behind
+    directivity = np.sinc(geometry.element_width_m * f0 / c * (dx / rho)) * cos_t
+    sigma_y = geometry.elevation_sigma_m(axial, c)
+    elevation = np.exp(-0.5 * np.square(elev / sigma_y))
+    spreading = geometry.reference_distance_m / np.maximum(dist, 1e-6)
+    gain = ((amp * geometry.adc_counts_per_unit) * elevation) * directivity * spreading
+
+    durations = np.maximum(np.rint(diam[:, 0] / c[:, 0] * 1e9), 1).astype(np.int64).tolist()
+    keys = tuple(sorted(set(durations)))
+    table, half = _template_table(keys, fs, f0, geometry.fractional_bandwidth)
+    width = table.shape[1]
+    row_of = {key: row for row, key in enumerate(keys)}
+    tpl_base = np.array([row_of[d] * width for d in durations], dtype=np.int64)
+    centre = (width - 1) // 2
+    k = np.arange(2 * half + 1)
+    pad = (n_rows - geometry.n_samples) // 2
+    start = np.floor(arrival).astype(np.int64) - half
+    np.maximum(start, -pad, out=start)
+    np.minimum(start, geometry.n_samples + pad - k.size, out=start)
+    n = start[:, :, None] + k                                         # (A, ch, K) sample indices
+    fine = np.rint((n - arrival[:, :, None]) * _OVERSAMPLE).astype(np.int64)
+    fine += centre
+    np.maximum(fine, 0, out=fine)                                     # only windows moved by the
+    np.minimum(fine, width - 1, out=fine)                             # clamp above reach the ends
+    fine += tpl_base[:, None, None]
+    values = table.reshape(-1)[fine]
+    values *= gain.astype(np.float32)[:, :, None]
+    row0 = (data[:, 0].astype(np.int64) * n_rows + pad) * n_ch
+    flat_idx = n * n_ch
+    flat_idx += (row0[:, None] + np.arange(n_ch))[:, :, None]
+
+    out = buf.reshape(-1)
+    for lo, hi in itertools.pairwise(bounds):
+        out[flat_idx[lo:hi]] += values[lo:hi]
+
+
+def _quantise_into(geometry: ProbeGeometry, frames: FloatArray, out: npt.NDArray[np.int16]) -> None:
+    lo, hi = geometry.adc_range_counts
+    np.clip(frames, lo, hi, out=frames)
+    np.rint(frames, out=frames)
+    out[...] = frames
+
+
+def _pad_rows(geometry: ProbeGeometry, scenes: Sequence[Scene]) -> int:
+    widest = max((a.diameter_m / s.sound_speed_m_s for s in scenes for a in s.absorbers), default=0.0)
+    return 2 * _template_half_samples(widest + 1e-9, geometry) + 2
+
+
+def render_signal(
+    geometry: ProbeGeometry,
+    absorbers: Sequence[Absorber],
+    sound_speed_m_s: float,
+    t0_s: float = 0.0,
+) -> FloatArray:
+    """The noiseless frame in ADC counts before rounding and clipping, float32 (samples, ch)."""
+    scene = Scene(tuple(absorbers), sound_speed_m_s, None, t0_s)
+    pad = _pad_rows(geometry, [scene])
+    buf = np.zeros((1, geometry.n_samples + 2 * pad, geometry.n_elements), dtype=np.float32)
+    _render_signal_into(geometry, [scene], buf)
+    return buf[0, pad : pad + geometry.n_samples].copy()
+
+
+def render_frames(
+    geometry: ProbeGeometry,
+    scenes: Sequence[Scene],
+    rng: np.random.Generator,
+    out: npt.NDArray[np.int16] | None = None,
+) -> npt.NDArray[np.int16]:
+    """Channel data of many scenes, int16 (frames, samples, channels), for datasets.
+
+    Draws the noise in scene order, frame by frame, so the result equals rendering each scene
+    with `render_frame` from the same generator: a dataset is reproducible whatever the batching.
+    """
+    n_frames = len(scenes)
+    shape = (n_frames, geometry.n_samples, geometry.n_elements)
+    if out is None:
+        out = np.empty(shape, dtype=np.int16)
+    elif out.shape != shape or out.dtype != np.int16:
+        raise ValueError(f"out must be int16 of shape {shape}")
+    for lo in range(0, n_frames, _CHUNK_FRAMES):
+        chunk = scenes[lo : lo + _CHUNK_FRAMES]
+        pad = _pad_rows(geometry, chunk)
+        buf = np.zeros((len(chunk), geometry.n_samples + 2 * pad, geometry.n_elements), dtype=np.float32)
+        _render_signal_into(geometry, chunk, buf)
+        frames = buf[:, pad : pad + geometry.n_samples]
+        _add_noise(geometry, frames, [s.snr_db for s in chunk], rng)
+        _quantise_into(geometry, frames, out[lo : lo + len(chunk)])
+    return out
+
+
+@functools.lru_cache(maxsize=1)
+def _gaussian_quantiles() -> FloatArray:
+    """65,536 equiprobable quantiles of N(0, 1), rescaled to unit variance.
+
+    Indexing this table with 16 random bits is a standard normal to 16-bit quantile resolution,
+    truncated at 4.33 sigma (a 64 x 1024 frame expects about one sample beyond that). It is four
+    to five times faster than numpy's ziggurat on this kind of core, and exact across machines.
+    """
+    q = np.asarray(ndtri((np.arange(1 << 16, dtype=np.float64) + 0.5) / (1 << 16)), dtype=np.float64)
+    q /= np.sqrt(np.mean(q * q))
+    table: FloatArray = q.astype(np.float32)
+    table.setflags(write=False)
+    return table
+
+
+# Bit generators whose raw output is 64 random bits (MT19937's raw output is only 32).
+_RAW_64_BIT = (np.random.PCG64, np.random.PCG64DXSM, np.random.Philox, np.random.SFC64)
+
+
+def _standard_normal(rng: np.random.Generator, n_frames: int, frame_size: int) -> FloatArray:
+    """(n_frames, frame_size) standard normals; each frame consumes whole words of the stream.
+
+    The raw 64-bit words are read directly when the generator has them (2.5 times faster than
+    `integers`), so the stream is consumed frame after frame and batching cannot change it.
+    """
+    words = -(-frame_size // 4)
+    if isinstance(rng.bit_generator, _RAW_64_BIT):
+        raw = np.asarray(rng.bit_generator.random_raw(n_frames * words), dtype=np.uint64)
+    else:
+        raw = rng.integers(0, 1 << 64, n_frames * words, dtype=np.uint64, endpoint=False)
+    bits = raw.view(np.uint16).reshape(n_frames, 4 * words)[:, :frame_size]
+    return np.take(_gaussian_quantiles(), bits)
+
+
+def _add_noise(
+    geometry: ProbeGeometry, frames: FloatArray, snr_db: Sequence[float | None], rng: np.random.Generator
+) -> None:
+    """k-Wave addNoise ('rms'): per frame std = rms(noiseless frame) / 10^(snr/20), plus the floor.
+
+    Frames without noise draw nothing, so batching never shifts the random stream.
+    """
+    var = np.full(len(snr_db), geometry.noise_floor_counts**2)
+    for j, snr in enumerate(snr_db):
+        if snr is not None and math.isfinite(snr):
+            sig = frames[j].reshape(-1)                # one frame's rows are contiguous in the buffer
+            rms2 = float(np.einsum("i,i->", sig, sig)) / sig.size      # not BLAS: stays on this thread
+            var[j] += rms2 / 10 ** (snr / 10)
+    noisy = np.flatnonzero(var > 0)
+    if noisy.size == 0:
+        return
+    frame_size = frames.shape[1] * frames.shape[2]
+    noise = _standard_normal(rng, noisy.size, frame_size).reshape(noisy.size, *frames.shape[1:])
+    noise *= np.sqrt(var[noisy]).astype(np.float32)[:, None, None]
+    if noisy.size == frames.shape[0]:
+        frames += noise
+    else:
+        frames[noisy] += noise
+
+
+def render_frame(
+    geometry: ProbeGeometry,
+    absorbers: Sequence[Absorber],
+    sound_speed_m_s: float,
+    snr_db: float | None,
+    rng: np.random.Generator,
+    t0_s: float = 0.0,
+) -> npt.NDArray[np.int16]:
+    """One frame of raw channel data, int16 (samples, channels), as the scanner records it.
+
+    `snr_db` is the channel SNR of k-Wave's addNoise; None renders the noiseless frame. The
+    generator is only used for the noise, so a seed fixes the frame.
+    """
+    scene = Scene(tuple(absorbers), sound_speed_m_s, snr_db, t0_s)
+    frame: npt.NDArray[np.int16] = render_frames(geometry, [scene], rng)[0]
+    return frame
+
+
+# ---------------------------------------------------------------------------------------------
+# Scenes for datasets and benchmarks
+# ---------------------------------------------------------------------------------------------
+
+
+def random_scene(rng: np.random.Generator) -> Scene:
+    """A scene drawn from the study's Table I ranges: one source, at most one reflection artifact.
+
+    The artifact's reflector is placed at 1-15 mm from the source (where Table I gives no range)
+    and 5 % of artifacts are brighter than usual (0.77-1.05), as in the study.
+    """
+    c = 1440.0 + 6.0 * float(rng.integers(0, 34))
+    lateral = (-743 + float(rng.integers(0, 1487))) * 0.1e-3
+    axial = (100 + float(rng.integers(0, 401))) * 0.2e-3
+    source = Sphere(lateral, axial, float(rng.uniform(0.9, 2.1)) * 1e-3, float(rng.uniform(0.7, 1.1)))
+    absorbers: list[Absorber] = [source]
+    if rng.integers(0, 2):
+        bright = rng.random() < 0.05
+        amp = float(rng.uniform(0.77, 1.05) if bright else rng.uniform(0.01, 0.5))
+        distance = float(rng.uniform(1e-3, 15e-3))
+        angle = float(rng.uniform(0, 2 * np.pi))
+        ref_lat, ref_ax = lateral + distance * math.cos(angle), max(axial + distance * math.sin(angle), 5e-3)
+        absorbers.append(ReflectionArtifact.from_reflector(source, ref_lat, ref_ax, amp))
+    return Scene(tuple(absorbers), c, float(rng.uniform(-5.0, 2.0)))
+
+
+def bench_render(n_frames: int = 2000, batch: bool = False, seed: int = 0) -> float:
+    """Frames per second of Table I scenes on this thread (numpy runs these kernels single-threaded)."""
+    geometry = ProbeGeometry()
+    rng = np.random.default_rng(seed)
+    scenes = [random_scene(rng) for _ in range(n_frames)]
+    render_frames(geometry, scenes[:_CHUNK_FRAMES], rng)           # warm the template cache
+    t = time.perf_counter()
+    if batch:
+        render_frames(geometry, scenes, rng)
+    else:
+        for s in scenes:
+            render_frame(geometry, s.absorbers, s.sound_speed_m_s, s.snr_db, rng, s.t0_s)
+    return n_frames / (time.perf_counter() - t)
+
+
+if __name__ == "__main__":
+    print(f"render_frame : {bench_render(2000):8.0f} frames/s")
+    print(f"render_frames: {bench_render(4000, batch=True):8.0f} frames/s")

@@ -1,0 +1,70 @@
+"""Wiring of a simulated rig: one world, one clock, the sim devices, and the real drivers on top.
+
+The laser's flash lamp runs on the sim clock; each emitted pulse goes, in this order, to the
+trigger box (which reports it on its serial line) and to the Vantage server (which renders the
+frame from the world at the pulse instant and sends it). The orchestrator then talks to them
+through `OpotekLaser`, `SerialTriggerBox` and `VantageScanner`, exactly as on the real rig.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from drivers.geometry import rotation_from_euler_xyz_deg, rotation_vector_from_rotation
+from drivers.interfaces import PulseTrigger
+from drivers.laser.opotek import OpotekLaser
+from drivers.laser.trigger import SerialTriggerBox
+from drivers.scanner.vantage import VantageScanner
+from hil.config import Protocol, Rig
+from sim_backends.clock import SimClock
+from sim_backends.laser import SimOpotekLaser, SimTriggerBox
+from sim_backends.robot import SimRobot
+from sim_backends.scanner import SimVantageServer
+from sim_backends.world import SimWorld
+
+
+@dataclass
+class SimDevices:
+    clock: SimClock
+    world: SimWorld
+    robot: SimRobot
+    laser: OpotekLaser
+    trigger: PulseTrigger | None
+    scanner: VantageScanner
+    laser_device: SimOpotekLaser
+    trigger_device: SimTriggerBox | None
+    server: SimVantageServer
+    closers: list[Callable[[], None]] = field(default_factory=list)
+
+    def truth_in_probe(self, t_ns: int) -> tuple[float, float, float]:
+        return self.world.truth_in_probe(t_ns)
+
+
+def build_sim_devices(rig: Rig, protocol: Protocol, realtime: bool = False, seed: int | None = None) -> SimDevices:
+    assert rig.sim is not None  # guaranteed by the rig model
+    settings = rig.sim
+    seed = settings.seed if seed is None else seed
+    clock = SimClock(realtime=realtime)
+    rotvec = rotation_vector_from_rotation(rotation_from_euler_xyz_deg(rig.tool_rotation_deg))
+    start_mm = settings.robot_start_mm or rig.nominal_probe_pose_in_base.translation_mm
+    robot = SimRobot(clock, [v / 1000.0 for v in start_mm], rotvec)
+    world = SimWorld(settings, robot, seed)
+    server = SimVantageServer(world.render_frame)
+    server.start()
+    laser_device = SimOpotekLaser(clock, prf_hz=protocol.laser.prf_hz, seed=seed)
+    laser_device.start()
+    closers: list[Callable[[], None]] = [server.stop, laser_device.stop]
+    trigger_device: SimTriggerBox | None = None
+    trigger: PulseTrigger | None = None
+    if rig.trigger is None or rig.trigger.kind == "serial_box":
+        trigger_device = SimTriggerBox(clock)
+        trigger_device.start()
+        closers.append(trigger_device.stop)
+        laser_device.add_pulse_listener(trigger_device.on_pulse)
+        trigger = SerialTriggerBox(trigger_device.port, clock.now_ns)
+    laser_device.add_pulse_listener(lambda pulse: server.on_pulse(pulse.pulse_id, pulse.t_ns))
+    laser = OpotekLaser(laser_device.port)
+    host, port = server.address
+    scanner = VantageScanner(host, port, reconnect_grace_s=protocol.watchdog.scanner_grace_s)
+    return SimDevices(clock, world, robot, laser, trigger, scanner, laser_device, trigger_device, server, closers)

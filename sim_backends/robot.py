@@ -1,0 +1,180 @@
+"""A simulated UR5e: commanded linear moves integrated on the sim clock with trapezoidal profiles.
+
+The path is a known function of time once commanded, which is what keeps a simulated run
+deterministic: the world asks `position_at(t)` for the tip at each pulse, and the 500 Hz pose
+stream is sampled from the same function on the controller's 2 ms grid.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.interfaces import PathWaypoint, PoseSample, RobotFault, RobotState, TcpPose
+from drivers.motion import TrapezoidProfile
+from sim_backends.clock import SimClock
+
+CONTROLLER_PERIOD_NS = 2_000_000  # the UR5e's 500 Hz control and RTDE period
+
+# The UR5e's tool limits as the controller enforces them (speed 1 m/s under the default safety
+# configuration is generous; this keeps the sim honest about accelerations too).
+MAX_TOOL_SPEED_M_S = 1.0
+MAX_TOOL_ACCEL_M_S2 = 5.0
+
+
+@dataclass(frozen=True)
+class _Segment:
+    t_start_ns: int
+    start_m: np.ndarray
+    end_m: np.ndarray
+    profile: TrapezoidProfile
+
+    @property
+    def t_end_ns(self) -> int:
+        return self.t_start_ns + int(round(self.profile.duration_s * 1e9))
+
+    def position_m(self, t_ns: int) -> np.ndarray:
+        if self.profile.length_m == 0:
+            return self.end_m
+        s = self.profile.distance_m((t_ns - self.t_start_ns) / 1e9) / self.profile.length_m
+        return np.asarray(self.start_m + s * (self.end_m - self.start_m), dtype=np.float64)
+
+
+class SimRobot:
+    """Implements `drivers.interfaces.Robot` on the virtual clock."""
+
+    def __init__(self, clock: SimClock, start_position_m: Sequence[float], rotvec: Sequence[float] = (math.pi, 0, 0)):
+        self._clock = clock
+        self._rest_m = np.asarray(start_position_m, dtype=np.float64)
+        self._rotvec = tuple(float(v) for v in rotvec)
+        self._segments: list[_Segment] = []
+        self._connected = False
+        self._protective_stop = False
+        self._tcp_offset = TcpPose(0, 0, 0, 0, 0, 0)
+        self._last_sample_ns = (clock.now_ns() // CONTROLLER_PERIOD_NS) * CONTROLLER_PERIOD_NS
+        self._lock = threading.Lock()
+
+    # -- Robot -----------------------------------------------------------------------------------
+    def connect(self) -> None:
+        self._connected = True
+        self._last_sample_ns = (self._clock.now_ns() // CONTROLLER_PERIOD_NS) * CONTROLLER_PERIOD_NS
+
+    def close(self) -> None:
+        if self._connected:
+            self.stop()
+        self._connected = False
+
+    def set_tcp(self, tcp_offset: TcpPose) -> None:
+        self._tcp_offset = tcp_offset
+
+    def tcp_pose(self) -> TcpPose:
+        return self._pose(self.position_at(self._clock.now_ns()))
+
+    def move_linear(self, pose: TcpPose, speed_m_s: float, accel_m_s2: float, asynchronous: bool = False) -> None:
+        self.move_path([PathWaypoint(pose, speed_m_s, accel_m_s2, 0.0)], asynchronous)
+
+    def move_path(self, waypoints: Sequence[PathWaypoint], asynchronous: bool = False) -> None:
+        self._require_ready()
+        for i, w in enumerate(waypoints):
+            if not (0 < w.speed_m_s <= MAX_TOOL_SPEED_M_S and 0 < w.accel_m_s2 <= MAX_TOOL_ACCEL_M_S2):
+                raise ValueError(
+                    f"waypoint {i}: speed {w.speed_m_s} m/s / accel {w.accel_m_s2} m/s^2 outside "
+                    f"(0, {MAX_TOOL_SPEED_M_S}] / (0, {MAX_TOOL_ACCEL_M_S2}]"
+                )
+        with self._lock:
+            t_ns = self._clock.now_ns()
+            here = self._position_locked(t_ns)
+            self._segments = []
+            for w in waypoints:
+                target = np.asarray(w.pose.position_m, dtype=np.float64)
+                length = float(np.linalg.norm(target - here))
+                seg = _Segment(t_ns, here, target, TrapezoidProfile(length, w.speed_m_s, w.accel_m_s2))
+                self._segments.append(seg)
+                t_ns, here = seg.t_end_ns, target
+                self._rotvec = tuple(w.pose[3:6])
+            self._rest_m = here
+        if not asynchronous:
+            self._clock.sleep_until_ns(self.motion_end_ns())
+
+    def motion_done(self) -> bool:
+        return self._clock.now_ns() >= self.motion_end_ns()
+
+    def stop(self, decel_m_s2: float = 2.0) -> None:
+        """Decelerate along the current segment at `decel_m_s2` from wherever the tool is now."""
+        with self._lock:
+            t_ns = self._clock.now_ns()
+            current = next((s for s in self._segments if s.t_start_ns <= t_ns < s.t_end_ns), None)
+            if current is None:
+                self._rest_m = self._position_locked(t_ns)
+                self._segments = []
+                return
+            speed = current.profile.speed_at((t_ns - current.t_start_ns) / 1e9)
+            here = current.position_m(t_ns)
+            direction = current.end_m - current.start_m
+            norm = float(np.linalg.norm(direction))
+            stop_m = speed * speed / (2 * decel_m_s2)
+            if speed <= 0 or norm == 0:
+                self._segments, self._rest_m = [], here
+                return
+            end = here + direction / norm * stop_m
+            # a pure deceleration: half a triangle whose peak is the current speed
+            profile = TrapezoidProfile(2 * stop_m, speed, decel_m_s2)
+            ramp_ns = int(round(profile.ramp_s * 1e9))
+            self._segments = [_Segment(t_ns - ramp_ns, here - direction / norm * stop_m, end, profile)]
+            self._rest_m = end
+
+    def state(self) -> RobotState:
+        return RobotState(
+            connected=self._connected,
+            program_running=self._connected,
+            protective_stop=self._protective_stop,
+            emergency_stop=False,
+            moving=not self.motion_done(),
+        )
+
+    def drain_poses(self) -> list[PoseSample]:
+        now = self._clock.now_ns()
+        out: list[PoseSample] = []
+        t = self._last_sample_ns + CONTROLLER_PERIOD_NS
+        while t <= now:
+            out.append(PoseSample(t, self._pose(self.position_at(t)), controller_time_s=t / 1e9))
+            t += CONTROLLER_PERIOD_NS
+        self._last_sample_ns = t - CONTROLLER_PERIOD_NS
+        return out
+
+    # -- the world's view ------------------------------------------------------------------------
+    def position_at(self, t_ns: int) -> np.ndarray:
+        """The tool tip in `base` (m) at any instant of the commanded path."""
+        with self._lock:
+            return self._position_locked(t_ns)
+
+    def motion_end_ns(self) -> int:
+        with self._lock:
+            return self._segments[-1].t_end_ns if self._segments else self._clock.now_ns()
+
+    def trip_protective_stop(self) -> None:
+        """Fault injection: the controller stops the arm where it is."""
+        self.stop(decel_m_s2=MAX_TOOL_ACCEL_M_S2)
+        self._protective_stop = True
+
+    # -- internals -------------------------------------------------------------------------------
+    def _position_locked(self, t_ns: int) -> np.ndarray:
+        for seg in self._segments:
+            if t_ns < seg.t_start_ns:
+                return seg.start_m
+            if t_ns < seg.t_end_ns:
+                return seg.position_m(t_ns)
+        return self._rest_m
+
+    def _pose(self, position_m: np.ndarray) -> TcpPose:
+        return TcpPose(float(position_m[0]), float(position_m[1]), float(position_m[2]), *self._rotvec)
+
+    def _require_ready(self) -> None:
+        if not self._connected:
+            raise RobotFault("sim robot: not connected")
+        if self._protective_stop:
+            raise RobotFault("sim robot: protective stop")

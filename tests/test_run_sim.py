@@ -1,0 +1,111 @@
+"""Whole runs on the simulated rig, read back with rosbags."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from hil.config import load_protocol, load_rig
+from hil.session import RunRequest, execute_run, prepare_run
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM_RIG = ROOT / "protocols" / "sim_rig.yaml"
+
+
+def short_protocol(tmp_path: Path, cycles: int = 1, length_mm: float = 6.0) -> Path:
+    data = yaml.safe_load((ROOT / "protocols" / "lateral_sweep.yaml").read_text())
+    data["sweep"].update(cycles=cycles, length_mm=length_mm)
+    path = tmp_path / "short.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def run_once(protocol_path: Path, out: Path, seed: int = 0, realtime: bool = False, rig_path: Path = SIM_RIG):
+    req = RunRequest(protocol_path, load_protocol(protocol_path), rig_path, load_rig(rig_path), None, out, seed,
+                     realtime)
+    return execute_run(prepare_run(req))
+
+
+def _stamp(header) -> int:
+    return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("run")
+    return run_once(short_protocol(tmp, cycles=2, length_mm=10.0), tmp / "out")
+
+
+def test_recording_follows_the_contract(short_run, read_mcap):
+    assert short_run.cause is None
+    rec = read_mcap(short_run.out_dir / "recording.mcap")
+    types = {topic: items[0][0] for topic, items in rec.items()}
+    assert types == {
+        "/tf": "tf2_msgs/msg/TFMessage", "/tf_static": "tf2_msgs/msg/TFMessage",
+        "/scanner/channel_data": "sensor_msgs/msg/Image", "/scanner/frame_info": "hil_msgs/msg/FrameInfo",
+        "/laser/pulse": "hil_msgs/msg/LaserPulse", "/detection/detections": "hil_msgs/msg/DetectionArray",
+        "/tracking/tip": "hil_msgs/msg/TipEstimate", "/events": "hil_msgs/msg/Event",
+        "/sim/truth": "geometry_msgs/msg/PointStamped",
+    }
+    images = [m for _, _, m in rec["/scanner/channel_data"]]
+    assert all(m.encoding == "16SC1" and m.width == 64 and m.height == 1024 and m.step == 128 for m in images)
+    assert all(m.header.frame_id == "probe" for m in images)
+    # one stamp per pulse, shared by the frame, its info, its pulse, its tip and the truth
+    frame_t = [_stamp(m.header) for m in images]
+    for topic in ("/scanner/frame_info", "/laser/pulse", "/tracking/tip", "/sim/truth", "/detection/detections"):
+        assert [_stamp(m.header) for _, _, m in rec[topic]] == frame_t, topic
+    assert np.allclose(np.diff(frame_t), 100_000_000)             # 10 Hz
+    pulse_ids = [m.pulse_id for _, _, m in rec["/laser/pulse"]]
+    assert pulse_ids == [m.pulse_id for _, _, m in rec["/scanner/frame_info"]]
+    assert pulse_ids == list(range(pulse_ids[0], pulse_ids[0] + len(pulse_ids)))
+    tf_t = np.array([_stamp(m.transforms[0].header) for _, _, m in rec["/tf"]])
+    assert np.allclose(np.diff(tf_t), 2_000_000)                  # 500 Hz, no gap
+    tf = rec["/tf"][0][2].transforms[0]
+    assert (tf.header.frame_id, tf.child_frame_id) == ("base", "tool_tip")
+    static = rec["/tf_static"][0][2].transforms[0]
+    assert (static.header.frame_id, static.child_frame_id) == ("base", "probe")
+    codes = [m.code for _, _, m in rec["/events"]]
+    assert codes.index("emission_on") < codes.index("sweep_start") < codes.index("sweep_end")
+    assert codes[-1] == "run_complete"
+
+
+def test_pulses_only_while_sweeping(short_run, read_mcap):
+    rec = read_mcap(short_run.out_dir / "recording.mcap")
+    events = {m.code: _stamp(m.header) for _, _, m in rec["/events"]}
+    pulse_t = [_stamp(m.header) for _, _, m in rec["/laser/pulse"]]
+    assert events["emission_on"] <= pulse_t[0] and pulse_t[-1] <= events["sweep_end"]
+
+
+def test_report_is_scored_from_the_recording(short_run):
+    r = short_run.report
+    for key in ("mae_axial_mm", "mae_lateral_mm", "sd_axial_mm", "sd_lateral_mm", "rejection_rate", "n_frames",
+                "frame_rate_hz", "detector", "truth_mae_axial_mm", "truth_mae_lateral_mm"):
+        assert key in r, key
+    assert r["n_frames"] == short_run.stats.frames
+    assert r["frame_rate_hz"] == pytest.approx(10.0, abs=0.01)
+    assert (short_run.out_dir / "report.json").is_file()
+
+
+def test_same_seed_same_data_and_another_seed_differs(tmp_path, read_mcap):
+    protocol = short_protocol(tmp_path)
+    a = read_mcap(run_once(protocol, tmp_path / "a", seed=3).out_dir / "recording.mcap", deserialize=False)
+    b = read_mcap(run_once(protocol, tmp_path / "b", seed=3).out_dir / "recording.mcap", deserialize=False)
+    c = read_mcap(run_once(protocol, tmp_path / "c", seed=4).out_dir / "recording.mcap", deserialize=False)
+    assert a.keys() == b.keys()
+    for topic in a:
+        assert [raw for _, raw, _ in a[topic]] == [raw for _, raw, _ in b[topic]], topic
+    assert [raw for _, raw, _ in a["/scanner/channel_data"]] != [raw for _, raw, _ in c["/scanner/channel_data"]]
+
+
+@pytest.mark.slow
+def test_realtime_gives_the_same_data_as_fast(tmp_path, read_mcap):
+    protocol = short_protocol(tmp_path, cycles=1, length_mm=4.0)
+    fast = read_mcap(run_once(protocol, tmp_path / "fast").out_dir / "recording.mcap", deserialize=False)
+    real = run_once(protocol, tmp_path / "real", realtime=True)
+    paced = read_mcap(real.out_dir / "recording.mcap", deserialize=False)
+    assert real.wall_s > 1.5  # it really was paced (about 2 s of experiment time)
+    for topic in fast:
+        assert [raw for _, raw, _ in fast[topic]] == [raw for _, raw, _ in paced[topic]], topic

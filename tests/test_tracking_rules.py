@@ -1,0 +1,91 @@
+"""The selection and validity rules, exactly as the study states them."""
+
+from __future__ import annotations
+
+from hil.config import SelectionSpec, TrackingSpec, ValiditySpec
+from hil.tracking.detection import Detection
+from hil.tracking.selection import select_tip, selection_key
+from hil.tracking.tracker import Tracker
+from hil.tracking.validity import ValidityWindow
+
+SPEC = SelectionSpec()
+
+
+def det(score: float, amplitude: float, label: str = "source", lateral_m: float = 0.0) -> Detection:
+    return Detection(label, lateral_m, 0.04, score, amplitude)  # type: ignore[arg-type]
+
+
+def test_amplitude_outweighs_a_higher_score():
+    bright = det(0.75, 0.9, lateral_m=0.001)       # 0.3 + 0.54 = 0.84
+    faint_confident = det(0.99, 0.2, lateral_m=0.002)  # 0.396 + 0.12 = 0.516
+    assert select_tip([faint_confident, bright], SPEC) is bright
+
+
+def test_zero_amplitude_is_ranked_by_score_alone():
+    outside = det(0.95, 0.0)
+    assert selection_key(outside, SPEC) == 0.95
+    inside = det(0.9, 0.9)                          # 0.36 + 0.54 = 0.90 < 0.95
+    assert select_tip([inside, outside], SPEC) is outside
+    assert select_tip([det(0.9, 1.0), outside], SPEC) is not outside  # 0.36 + 0.6 = 0.96
+
+
+def test_artifacts_are_never_selected():
+    assert select_tip([det(0.99, 1.0, label="artifact")], SPEC) is None
+    src = det(0.5, 0.1)
+    assert select_tip([det(0.99, 1.0, label="artifact"), src], SPEC) is src
+
+
+def test_weights_come_from_the_protocol():
+    score_only = SelectionSpec(score_weight=1.0, amplitude_weight=0.0)
+    a, b = det(0.9, 0.1), det(0.8, 1.0)
+    assert select_tip([a, b], score_only) is a
+    assert select_tip([a, b], SPEC) is b
+
+
+def test_validity_needs_a_full_window_of_confident_detections():
+    window = ValidityWindow(ValiditySpec())
+    results = [window.update(True, 0.9, 0.001 * i, 0.04) for i in range(6)]
+    assert results == [False, False, False, False, True, True]
+
+
+def test_one_low_score_invalidates_the_next_five_frames():
+    window = ValidityWindow(ValiditySpec())
+    for _ in range(5):
+        window.update(True, 0.9, 0.0, 0.04)
+    assert window.update(True, 0.7, 0.0, 0.04) is False    # score must be > 0.7, not >=
+    assert [window.update(True, 0.9, 0.0, 0.04) for _ in range(5)] == [False, False, False, False, True]
+
+
+def test_a_jump_over_the_motion_limit_is_not_valid():
+    window = ValidityWindow(ValiditySpec(max_motion_mm=10.0))
+    for _ in range(4):
+        window.update(True, 0.9, 0.0, 0.04)
+    assert window.update(True, 0.9, 0.0101, 0.04) is False
+    window2 = ValidityWindow(ValiditySpec(max_motion_mm=10.0))
+    for _ in range(4):
+        window2.update(True, 0.9, 0.0, 0.04)
+    assert window2.update(True, 0.9, 0.0099, 0.04) is True
+
+
+def test_a_missed_frame_breaks_the_window():
+    window = ValidityWindow(ValiditySpec(window_frames=3))
+    assert [window.update(True, 0.9), window.update(True, 0.9), window.update(False)] == [False, False, False]
+    assert [window.update(True, 0.9), window.update(True, 0.9), window.update(True, 0.9)] == [False, False, True]
+
+
+class _FixedDetector:
+    name = "fixed"
+
+    def __init__(self, outputs):
+        self.outputs = list(outputs)
+
+
+def test_tracker_reports_chosen_tip_and_validity():
+    tracker = Tracker(_FixedDetector([]), TrackingSpec(validity=ValiditySpec(window_frames=2)))
+    r1 = tracker.track_detections(1, [det(0.9, 0.5, lateral_m=0.003)])
+    r2 = tracker.track_detections(2, [det(0.9, 0.5, lateral_m=0.003), det(0.2, 0.1, "artifact")])
+    r3 = tracker.track_detections(3, [])
+    assert (r1.tip.detected, r1.tip.valid) == (True, False)
+    assert (r2.tip.detected, r2.tip.valid, r2.tip.lateral_m) == (True, True, 0.003)
+    assert len(r2.detections) == 2
+    assert (r3.tip.detected, r3.tip.valid, r3.tip.detector) == (False, False, "fixed")
