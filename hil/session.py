@@ -89,6 +89,7 @@ def execute_run(prep: PreparedRun, console: Console | None = None) -> RunResult:
                             scanner_lag_ns=int(round(prep.calibration.lag_ms * 1e6)))
     recorder = Recorder(mcap_path)
     context = RunContext(
+        name=f"protocol {req.protocol.name}",
         protocol_text=req.protocol_path.read_text(), rig_text=req.rig_path.read_text(), mode=req.rig.kind,
         seed=prep.seed, software_version=__version__, detector=prep.detector.name,
         model_checksum=getattr(prep.detector, "checksum", ""), calibration=prep.calibration.metadata(),

@@ -10,6 +10,7 @@ import numpy as np
 from drivers.geometry import RigidTransform
 from drivers.interfaces import ChannelFrame, LaserPulse, PoseSample
 from hil.tracking.detection import Detection
+from hil.tracking.tracker import TipEstimate
 
 BASE_FRAME = "base"
 TOOL_TIP_FRAME = "tool_tip"
@@ -94,6 +95,14 @@ def detections(t_ns: int, frame_sequence: int, detector: str, found: list[Detect
              "score": float(d.score), "amplitude": float(d.amplitude)}
             for d in found
         ],
+    }
+
+
+def tip_estimate(t_ns: int, tip: TipEstimate) -> dict[str, Any]:
+    return {
+        "header": header(t_ns, PROBE_FRAME), "frame_sequence": tip.frame_sequence, "detected": tip.detected,
+        "valid": tip.valid, "lateral_m": float(tip.lateral_m), "axial_m": float(tip.axial_m),
+        "score": float(tip.score), "amplitude": float(tip.amplitude), "detector": tip.detector,
     }
 
 

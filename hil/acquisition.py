@@ -1,0 +1,262 @@
+"""Taking data from a rig: devices connected, each laser period's frame, pulse and poses, tracked
+and recorded. Shared by every procedure that moves and emits (the sweep runner, calibration).
+
+Time moves only through `clock.sleep_until_ns`: a real sleep on the lab's wall clock, and what
+advances the simulated world on the sim clock. Everything else is read from the device streams,
+so a procedure never knows which rig it has.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from drivers.geometry import RigidTransform
+from drivers.interfaces import ChannelFrame, DeviceTimeout, LaserPulse, PoseSample, TcpPose
+from hil.config import Rig, WatchdogSpec
+from hil.plan import check_approach
+from hil.recording import messages as msg
+from hil.recording.writer import Recorder
+from hil.rig import RigDevices
+from hil.safety import SafetyController, SafetyState
+from hil.tracking.tracker import Tracker, TrackResult
+
+log = logging.getLogger(__name__)
+
+POLL_NS = 20_000_000  # how often motion is checked while no frames flow
+
+
+class RunAborted(Exception):
+    """The procedure stopped before it finished; the message is the one-line cause."""
+
+
+@dataclass
+class RunStats:
+    frames: int = 0
+    valid: int = 0
+    poses: int = 0
+    pulses: int = 0
+    frames_without_pulse: int = 0
+    dropped_frames: int = 0
+    experiment_s: float = 0.0   # clock time from the start of the procedure to the safe state
+    detect_s: list[float] = field(default_factory=list)
+
+
+@dataclass
+class RunContext:
+    """What the run is, for the recording's metadata."""
+
+    name: str
+    protocol_text: str
+    rig_text: str
+    mode: str
+    seed: int | None
+    software_version: str
+    detector: str
+    model_checksum: str
+    calibration: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """One acquired frame as the procedures see it: the pulse stamp, tracking, and (sim) truth."""
+
+    frame: ChannelFrame
+    pulse: LaserPulse
+    result: TrackResult
+    truth_in_probe_m: tuple[float, float, float] | None
+
+
+FrameListener = Callable[[FrameRecord], None]
+
+
+class Acquisition:
+    def __init__(self, rig: Rig, devices: RigDevices, tracker: Tracker, recorder: Recorder,
+                 watchdog: WatchdogSpec, prf_hz: float) -> None:
+        self.rig, self.devices, self.tracker, self.recorder = rig, devices, tracker, recorder
+        self.watchdog = watchdog
+        self.clock = devices.clock
+        self.stats = RunStats()
+        self.safety = SafetyController(devices.laser, devices.robot, self._on_transition)
+        self.listeners: list[FrameListener] = []
+        self.period_ns = int(round(1e9 / prf_hz))
+        self.prf_hz = prf_hz
+        self._next_wake_ns = 0
+        self._last_frame_counter: int | None = None
+        self._pending_pulses: list[LaserPulse] = []
+
+    # -- set-up ----------------------------------------------------------------------------------
+    def write_header(self, context: RunContext, probe_in_base: RigidTransform) -> None:
+        t = self.clock.now_ns()
+        self.recorder.add_metadata("hil.run", {
+            "name": context.name, "protocol": context.protocol_text, "rig": context.rig_text,
+            "mode": context.mode, "seed": "" if context.seed is None else str(context.seed),
+            "software_version": context.software_version, "detector": context.detector,
+            "model_checksum": context.model_checksum, "start_time_ns": str(t), "rig_name": self.rig.name,
+        })
+        self.recorder.add_metadata("hil.calibration", {k: json.dumps(v) for k, v in context.calibration.items()})
+        self.recorder.write("/tf_static", msg.tf_static_probe(t, probe_in_base), t)
+        self.event("info", "run_start", f"{context.name} on rig {self.rig.name} ({context.mode})")
+
+    def connect(self) -> None:
+        """Connect every device and check it is ready; nothing moves or emits."""
+        d = self.devices
+        d.robot.connect()
+        d.laser.connect()
+        if d.trigger is not None:
+            d.trigger.connect()
+        d.scanner.connect()
+        self.safety.to(SafetyState.CONNECTED, "all devices connected")
+        if self.rig.robot is not None:
+            offset = self.rig.robot.tcp_offset.transform()
+            (x, y, z), (rx, ry, rz) = offset.translation_m.tolist(), offset.rotation_vector()
+            d.robot.set_tcp(TcpPose(x, y, z, rx, ry, rz))
+        state = d.robot.state()
+        if not state.healthy:
+            raise RunAborted(f"robot not ready: {state}")
+        status = d.laser.status()
+        self.event("info", "laser_status", f"laser {status.state.value}, {status.wavelength_nm} nm, "
+                   f"{status.prf_hz} Hz, firmware {status.firmware!r}")
+        if abs(status.prf_hz - self.prf_hz) > 1e-6:
+            raise RunAborted(f"laser runs at {status.prf_hz} Hz, the protocol needs {self.prf_hz} Hz")
+        check_approach(self.rig, d.robot.tcp_pose())
+
+    def arm(self, wavelength_nm: float) -> None:
+        self.devices.laser.set_wavelength_nm(wavelength_nm)
+        self.devices.laser.arm()
+        self.safety.to(SafetyState.ARMED, "laser armed, emission off")
+
+    # -- motion without emission -----------------------------------------------------------------
+    def move_and_wait(self, pose: TcpPose, speed_m_s: float, accel_m_s2: float) -> None:
+        """A linear move, asynchronous so that a stop can interrupt it, recording poses meanwhile."""
+        robot = self.devices.robot
+        robot.move_linear(pose, speed_m_s, accel_m_s2, asynchronous=True)
+        while not robot.motion_done():
+            self.clock.sleep_until_ns(self.clock.now_ns() + POLL_NS)
+            self.drain_poses()
+            self.check_robot("moving")
+        self.drain_poses()
+
+    def check_robot(self, during: str) -> None:
+        state = self.devices.robot.state()
+        if not state.healthy:
+            raise RunAborted(f"robot fault while {during}: {state}")
+
+    # -- emission --------------------------------------------------------------------------------
+    def start_emission(self, reason: str) -> None:
+        self.safety.start_emission()
+        self.event("info", "emission_on", reason)
+        self._next_wake_ns = self.clock.now_ns() + self.period_ns
+
+    def stop_emission(self, reason: str) -> None:
+        self.safety.stop_emission()
+        self.event("info", "emission_off", reason)
+
+    def acquire_one(self) -> FrameRecord:
+        """One laser period: let time reach the next pulse, then take its frame, pulse and poses."""
+        self.clock.sleep_until_ns(self._next_wake_ns)
+        self._next_wake_ns += self.period_ns
+        try:
+            frame = self.devices.scanner.next_frame(timeout_s=self.watchdog.frame_timeout_s)
+        except DeviceTimeout as exc:
+            raise RunAborted(f"no frame from the scanner for {self.watchdog.frame_timeout_s} s") from exc
+        received_ns = self.clock.now_ns()
+        pulse = self._pulse_for(frame)
+        self.drain_poses()
+        return self._process(frame, pulse, received_ns)
+
+    def acquire_for(self, duration_s: float) -> list[FrameRecord]:
+        t_end = self.clock.now_ns() + int(duration_s * 1e9)
+        records = []
+        while self.clock.now_ns() < t_end:
+            records.append(self.acquire_one())
+        return records
+
+    # -- the safe end ----------------------------------------------------------------------------
+    def finish(self, t_start_ns: int, cause: str | None, done_text: str) -> None:
+        """The one stop sequence, whatever happened; then the devices are released."""
+        try:
+            self.safety.safe_stop(cause or done_text)
+            self.drain_poses()
+            self.stats.experiment_s = (self.clock.now_ns() - t_start_ns) / 1e9
+            self.event("error" if cause else "info", "abort" if cause else "run_complete",
+                       cause or f"{done_text}; emission off, robot stopped")
+        finally:
+            self.devices.close()
+
+    # -- internals -------------------------------------------------------------------------------
+    def _pulse_for(self, frame: ChannelFrame) -> LaserPulse:
+        """The laser pulse a frame recorded: from the trigger box by id, else from the scanner's stamp."""
+        trigger = self.devices.trigger
+        if trigger is None:
+            return LaserPulse(frame.pulse_id, frame.t_ns + self.devices.scanner_lag_ns)
+        while True:
+            pending = [p for p in self._pending_pulses if p.pulse_id >= frame.pulse_id]
+            self._pending_pulses = pending
+            match = next((p for p in pending if p.pulse_id == frame.pulse_id), None)
+            if match is not None:
+                self._pending_pulses.remove(match)
+                return match
+            if pending:  # the trigger is already past this frame's pulse
+                break
+            try:
+                self._pending_pulses.append(trigger.next_pulse(timeout_s=self.watchdog.pulse_timeout_s))
+            except DeviceTimeout:
+                break
+        self.stats.frames_without_pulse += 1
+        self.event("warning", "pulse_missing", f"no trigger pulse {frame.pulse_id}: stamped from the scanner")
+        return LaserPulse(frame.pulse_id, frame.t_ns + self.devices.scanner_lag_ns)
+
+    def _process(self, frame: ChannelFrame, pulse: LaserPulse, received_ns: int) -> FrameRecord:
+        if self._last_frame_counter is not None and frame.frame_counter != self._last_frame_counter + 1:
+            gap = frame.frame_counter - self._last_frame_counter - 1
+            self.stats.dropped_frames += max(gap, 0)
+            self.tracker.reset()
+            self.event("warning", "frames_dropped", f"{gap} frame(s) missing before frame {frame.frame_counter}")
+            if self.stats.dropped_frames > self.watchdog.max_dropped_frames:
+                raise RunAborted(f"{self.stats.dropped_frames} frames dropped, over the protocol's limit "
+                                 f"({self.watchdog.max_dropped_frames})")
+        self._last_frame_counter = frame.frame_counter
+        t = pulse.t_ns
+        wall0 = time.perf_counter()
+        result = self.tracker.track(frame)
+        self.stats.detect_s.append(time.perf_counter() - wall0)
+        tip = result.tip
+        log_ns = self.clock.now_ns()
+        w = self.recorder.write
+        w("/laser/pulse", msg.laser_pulse(pulse), received_ns)
+        w("/scanner/channel_data", msg.channel_image(frame, t), received_ns)
+        w("/scanner/frame_info", msg.frame_info(frame, t), received_ns)
+        w("/detection/detections", msg.detections(t, frame.frame_counter, tip.detector, result.detections), log_ns)
+        w("/tracking/tip", msg.tip_estimate(t, tip), log_ns)
+        truth = self.devices.truth_in_probe(t) if self.devices.truth_in_probe is not None else None
+        if truth is not None:
+            w("/sim/truth", msg.point_stamped(t, msg.PROBE_FRAME, truth), log_ns)
+        self.stats.frames += 1
+        self.stats.pulses += 1
+        self.stats.valid += int(tip.valid)
+        record = FrameRecord(frame, pulse, result, truth)
+        for listener in self.listeners:
+            listener(record)
+        return record
+
+    def drain_poses(self) -> list[PoseSample]:
+        samples: list[PoseSample] = self.devices.robot.drain_poses()
+        log_ns = self.clock.now_ns()
+        for s in samples:
+            self.recorder.write("/tf", msg.tf_tool_tip(s), max(log_ns, s.t_ns))
+        self.stats.poses += len(samples)
+        return samples
+
+    def event(self, level: str, code: str, text: str) -> None:
+        t = self.clock.now_ns()
+        log.log(logging.ERROR if level == "error" else logging.WARNING if level == "warning" else logging.INFO,
+                "%s: %s", code, text)
+        self.recorder.write("/events", msg.event(t, level, code, text), t)
+
+    def _on_transition(self, old: SafetyState, new: SafetyState, reason: str) -> None:
+        self.event("info", "state", f"{old.value} -> {new.value}" + (f": {reason}" if reason else ""))
