@@ -8,6 +8,7 @@ so a procedure never knows which rig it has.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import time
@@ -16,7 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from drivers.geometry import RigidTransform
-from drivers.interfaces import ChannelFrame, DeviceTimeout, LaserPulse, PoseSample, TcpPose
+from drivers.interfaces import ChannelFrame, DeviceTimeout, LaserFault, LaserPulse, LaserState, PoseSample, TcpPose
 from hil.config import Rig, WatchdogSpec
 from hil.plan import check_approach
 from hil.recording import messages as msg
@@ -32,6 +33,10 @@ POLL_NS = 20_000_000  # how often motion is checked while no frames flow
 
 class RunAborted(Exception):
     """The procedure stopped before it finished; the message is the one-line cause."""
+
+
+class OperatorInterrupt(BaseException):
+    """SIGINT or SIGTERM: a clean abort the operator asked for (a BaseException, like Ctrl-C)."""
 
 
 @dataclass
@@ -86,6 +91,11 @@ class Acquisition:
         self.period_ns = int(round(1e9 / prf_hz))
         self.prf_hz = prf_hz
         self._next_wake_ns = 0
+        self._last_frame_ns = 0
+        self._last_laser_check_ns = 0
+        self._last_pose_ns: int | None = None
+        self._seen_reconnects = 0
+        self._seen_corrupt = 0
         self._last_frame_counter: int | None = None
         self._pending_pulses: list[LaserPulse] = []
 
@@ -118,6 +128,8 @@ class Acquisition:
         state = d.robot.state()
         if not state.healthy:
             raise RunAborted(f"robot not ready: {state}")
+        self.drain_poses()
+        self._last_pose_ns = self.clock.now_ns()
         status = d.laser.status()
         self.event("info", "laser_status", f"laser {status.state.value}, {status.wavelength_nm} nm, "
                    f"{status.prf_hz} Hz, firmware {status.firmware!r}")
@@ -150,24 +162,48 @@ class Acquisition:
     def start_emission(self, reason: str) -> None:
         self.safety.start_emission()
         self.event("info", "emission_on", reason)
-        self._next_wake_ns = self.clock.now_ns() + self.period_ns
+        now = self.clock.now_ns()
+        self._next_wake_ns = now + self.period_ns
+        self._last_frame_ns = self._last_laser_check_ns = now
 
     def stop_emission(self, reason: str) -> None:
         self.safety.stop_emission()
         self.event("info", "emission_off", reason)
 
     def acquire_one(self) -> FrameRecord:
-        """One laser period: let time reach the next pulse, then take its frame, pulse and poses."""
-        self.clock.sleep_until_ns(self._next_wake_ns)
-        self._next_wake_ns += self.period_ns
-        try:
-            frame = self.devices.scanner.next_frame(timeout_s=self.watchdog.frame_timeout_s)
-        except DeviceTimeout as exc:
-            raise RunAborted(f"no frame from the scanner for {self.watchdog.frame_timeout_s} s") from exc
+        """Let time reach the next pulse and take its frame, pulse and poses; a pulse without a
+        frame (a scanner reconnecting) is waited out, up to the watchdog's time without frames."""
+        wd = self.watchdog
+        while True:
+            self.clock.sleep_until_ns(self._next_wake_ns)
+            self._next_wake_ns += self.period_ns
+            try:
+                frame = self.devices.scanner.next_frame(timeout_s=self.period_ns / 1e9 + 0.05)
+                break
+            except DeviceTimeout:
+                self.drain_poses()
+                self._check_laser()
+                silent_s = (self.clock.now_ns() - self._last_frame_ns) / 1e9
+                if silent_s > wd.frame_timeout_s:
+                    raise RunAborted(f"no frame from the scanner for {silent_s:.1f} s "
+                                     f"(frame_timeout_s {wd.frame_timeout_s} s)") from None
         received_ns = self.clock.now_ns()
+        self._last_frame_ns = received_ns
         pulse = self._pulse_for(frame)
         self.drain_poses()
+        self._check_laser()
         return self._process(frame, pulse, received_ns)
+
+    def _check_laser(self) -> None:
+        """Read the laser's status every `laser_check_s`: a latched fault or an open interlock ends the run."""
+        now = self.clock.now_ns()
+        if now - self._last_laser_check_ns < self.watchdog.laser_check_s * 1e9:
+            return
+        self._last_laser_check_ns = now
+        status = self.devices.laser.status()
+        if status.state is LaserState.FAULT or not status.interlock_closed:
+            raise LaserFault(f"laser reports {status.fault or 'a fault'}"
+                             + ("" if status.interlock_closed else " (interlock open)"))
 
     def acquire_for(self, duration_s: float) -> list[FrameRecord]:
         t_end = self.clock.now_ns() + int(duration_s * 1e9)
@@ -181,7 +217,10 @@ class Acquisition:
         """The one stop sequence, whatever happened; then the devices are released."""
         try:
             self.safety.safe_stop(cause or done_text)
-            self.drain_poses()
+            for step in self.safety.stop_actions:
+                self.event("info" if " failed" not in step else "error", "safe_stop", step)
+            with contextlib.suppress(RunAborted):  # the poses are recorded; a stall now changes nothing
+                self.drain_poses()
             self.stats.experiment_s = (self.clock.now_ns() - t_start_ns) / 1e9
             self.event("error" if cause else "info", "abort" if cause else "run_complete",
                        cause or f"{done_text}; emission off, robot stopped")
@@ -221,6 +260,7 @@ class Acquisition:
                 raise RunAborted(f"{self.stats.dropped_frames} frames dropped, over the protocol's limit "
                                  f"({self.watchdog.max_dropped_frames})")
         self._last_frame_counter = frame.frame_counter
+        self._report_scanner_stats()
         t = pulse.t_ns
         wall0 = time.perf_counter()
         result = self.tracker.track(frame)
@@ -244,12 +284,34 @@ class Acquisition:
             listener(record)
         return record
 
+    def _report_scanner_stats(self) -> None:
+        stats = self.devices.scanner.stats()
+        if stats.reconnects > self._seen_reconnects:
+            self.event("warning", "scanner_reconnect", f"scanner reconnected ({stats.reconnects} so far)")
+        if stats.frames_corrupt > self._seen_corrupt:
+            self.event("warning", "scanner_corrupt_frame",
+                       f"{stats.frames_corrupt - self._seen_corrupt} corrupt frame(s) rejected, stream resynchronised")
+        self._seen_reconnects, self._seen_corrupt = stats.reconnects, stats.frames_corrupt
+
     def drain_poses(self) -> list[PoseSample]:
+        """Record the pose samples that arrived; a gap over `pose_stall_ms` is a fault."""
         samples: list[PoseSample] = self.devices.robot.drain_poses()
         log_ns = self.clock.now_ns()
         for s in samples:
             self.recorder.write("/tf", msg.tf_tool_tip(s), max(log_ns, s.t_ns))
         self.stats.poses += len(samples)
+        if self._last_pose_ns is not None:
+            stall_ns = self.watchdog.pose_stall_ms * 1e6
+            previous = self._last_pose_ns
+            for s in samples:
+                if s.t_ns - previous > stall_ns:
+                    raise RunAborted(f"robot pose stream stalled for {(s.t_ns - previous) / 1e6:.0f} ms "
+                                     f"(pose_stall_ms {self.watchdog.pose_stall_ms:g})")
+                previous = s.t_ns
+            if log_ns - previous > stall_ns + self.period_ns:  # nothing new for longer than a stall allows
+                raise RunAborted(f"robot pose stream stalled: no pose for {(log_ns - previous) / 1e6:.0f} ms")
+        if samples:
+            self._last_pose_ns = samples[-1].t_ns
         return samples
 
     def event(self, level: str, code: str, text: str) -> None:

@@ -93,10 +93,12 @@ class TrackingSpec(_Model):
 
 
 class WatchdogSpec(_Model):
-    frame_timeout_s: float = Field(2.0, gt=0, le=60, description="longest wait for the next frame")
-    pulse_timeout_s: float = Field(1.0, gt=0, le=60)
+    frame_timeout_s: float = Field(2.0, gt=0, le=60, description="longest time without a frame while emitting")
+    pulse_timeout_s: float = Field(1.0, gt=0, le=60, description="longest wait for a frame's trigger pulse")
     scanner_grace_s: float = Field(2.0, ge=0, le=60, description="scanner reconnect grace period")
-    max_dropped_frames: int = Field(10, ge=0)
+    max_dropped_frames: int = Field(30, ge=0, description="frames lost per run (counter gaps) before aborting")
+    pose_stall_ms: float = Field(50.0, gt=0, le=10_000, description="longest gap in the robot's pose stream")
+    laser_check_s: float = Field(0.5, gt=0, le=60, description="how often the laser's status is read while emitting")
 
 
 class Protocol(_Model):
@@ -178,6 +180,52 @@ class ClutterSpec(_Model):
         return self
 
 
+class _Fault(_Model):
+    at_s: float = Field(..., ge=0, description="seconds after the run's first pulse")
+
+
+class ScannerDisconnectFault(_Fault):
+    kind: Literal["scanner_disconnect"]
+    duration_s: float = Field(1.0, gt=0, le=600)
+
+
+class ScannerCorruptFrameFault(_Fault):
+    kind: Literal["scanner_corrupt_frame"]
+    corruption: Literal["bad_magic", "wrong_length", "truncated"] = "bad_magic"
+
+
+class FrameDropFault(_Fault):
+    kind: Literal["frame_drop"]
+    count: int = Field(1, ge=1, le=100_000)
+
+
+class LaserSerialTimeoutFault(_Fault):
+    kind: Literal["laser_serial_timeout"]
+
+
+class LaserFaultFault(_Fault):
+    kind: Literal["laser_fault"]
+    interlock: bool = Field(False, description="an open interlock rather than a reported error")
+    code: int = 42
+    text: str = "simulated laser error"
+
+
+class RobotProtectiveStopFault(_Fault):
+    kind: Literal["robot_protective_stop"]
+
+
+class RobotPoseStallFault(_Fault):
+    kind: Literal["robot_pose_stall"]
+    duration_s: float = Field(0.2, gt=0, le=600)
+
+
+SimFault = Annotated[
+    ScannerDisconnectFault | ScannerCorruptFrameFault | FrameDropFault | LaserSerialTimeoutFault
+    | LaserFaultFault | RobotProtectiveStopFault | RobotPoseStallFault,
+    Field(discriminator="kind"),
+]
+
+
 class SimSettings(_Model):
     """The simulated world's truth, which the orchestrator never reads directly."""
 
@@ -191,16 +239,12 @@ class SimSettings(_Model):
     probe_pose_in_base: PoseConfig
     scanner_lag_ms: float = Field(0.0, ge=-1000, le=1000, description="scanner clock behind the robot clock")
     robot_start_mm: Vec3 | None = Field(None, description="tool tip at power-on, in base")
-    faults: list[dict[str, Any]] = Field(default_factory=list)
+    faults: list[SimFault] = Field(default_factory=list, description="faults to inject, by kind")
 
     @model_validator(mode="after")
     def _check(self) -> SimSettings:
         _ordered("channel_snr_db", *self.channel_snr_db)
         _ordered("tip_amplitude", *self.tip_amplitude)
-        if self.faults:
-            raise ValueError(
-                "fault injection is not available in this version; only an empty list is accepted"
-            )
         return self
 
 

@@ -6,7 +6,7 @@ from collections.abc import Callable
 
 from drivers.geometry import RigidTransform
 from drivers.interfaces import DeviceError
-from hil.acquisition import Acquisition, RunAborted, RunContext, RunStats
+from hil.acquisition import Acquisition, OperatorInterrupt, RunAborted, RunContext, RunStats
 from hil.config import Protocol, Rig
 from hil.plan import SweepPlan, plan_sweep, preflight
 from hil.recording.writer import Recorder
@@ -49,6 +49,8 @@ class Runner:
             self._sweep()
         except KeyboardInterrupt:
             cause = "interrupted by the operator (Ctrl-C)"
+        except OperatorInterrupt as exc:
+            cause = f"interrupted by the operator ({exc})"
         except (DeviceError, RunAborted, ValueError) as exc:
             cause = f"{type(exc).__name__}: {exc}"
         finally:

@@ -23,9 +23,11 @@ tracking:
   selection: {score_weight: 0.4, amplitude_weight: 0.6}
   validity: {window_frames: 5, min_score: 0.7, max_motion_mm: 10}
 watchdog:
-  frame_timeout_s: 2.0
+  frame_timeout_s: 2.0             # longest time without a frame while emitting
   pulse_timeout_s: 1.0
   scanner_grace_s: 2.0
-  max_dropped_frames: 10
+  max_dropped_frames: 30          # per run; a disconnect inside the 2 s grace loses up to 20
+  pose_stall_ms: 50               # longest gap in the 500 Hz pose stream
+  laser_check_s: 0.5              # the laser's status is read this often while emitting
 calibration: null                 # a calibration file; or pass --calibration
 max_calibration_residual_mm: 1.0

@@ -46,6 +46,12 @@ class SimClock:
         self._timers: list[_Timer] = []
         self._seq = itertools.count()
         self._lock = threading.RLock()
+        self._settle_hooks: list[Callable[[], None]] = []
+
+    def add_settle_hook(self, fn: Callable[[], None]) -> None:
+        """Run `fn` before each timer fires: where a simulated link must finish what it started
+        in wall time (a client reconnecting) before virtual time moves on."""
+        self._settle_hooks.append(fn)
 
     def now_ns(self) -> int:
         return self._now_ns
@@ -72,6 +78,8 @@ class SimClock:
                 timer = heapq.heappop(self._timers)
                 if timer.cancelled:
                     continue
+                for hook in self._settle_hooks:
+                    hook()
                 self._advance(max(timer.t_ns, self._now_ns))
                 timer.fn(timer.t_ns)
                 if timer.period_ns and not timer.cancelled:

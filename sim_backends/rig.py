@@ -12,12 +12,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from drivers.geometry import rotation_from_euler_xyz_deg, rotation_vector_from_rotation
-from drivers.interfaces import PulseTrigger
+from drivers.interfaces import ChannelFrame, DeviceTimeout, PulseTrigger, ScannerStats
 from drivers.laser.opotek import OpotekLaser
 from drivers.laser.trigger import SerialTriggerBox
 from drivers.scanner.vantage import VantageScanner
 from hil.config import Protocol, Rig
 from sim_backends.clock import SimClock
+from sim_backends.faults import FaultInjector
 from sim_backends.laser import SimOpotekLaser, SimTriggerBox
 from sim_backends.robot import SimRobot
 from sim_backends.scanner import SimVantageServer
@@ -31,10 +32,11 @@ class SimDevices:
     robot: SimRobot
     laser: OpotekLaser
     trigger: PulseTrigger | None
-    scanner: VantageScanner
+    scanner: SimPacedScanner
     laser_device: SimOpotekLaser
     trigger_device: SimTriggerBox | None
     server: SimVantageServer
+    faults: FaultInjector
     closers: list[Callable[[], None]] = field(default_factory=list)
 
     def truth_in_probe(self, t_ns: int) -> tuple[float, float, float]:
@@ -66,5 +68,40 @@ def build_sim_devices(rig: Rig, protocol: Protocol, realtime: bool = False, seed
     laser_device.add_pulse_listener(lambda pulse: server.on_pulse(pulse.pulse_id, pulse.t_ns))
     laser = OpotekLaser(laser_device.port)
     host, port = server.address
-    scanner = VantageScanner(host, port, reconnect_grace_s=protocol.watchdog.scanner_grace_s)
-    return SimDevices(clock, world, robot, laser, trigger, scanner, laser_device, trigger_device, server, closers)
+    client = VantageScanner(host, port, reconnect_grace_s=protocol.watchdog.scanner_grace_s)
+    scanner = SimPacedScanner(client, server)
+    clock.add_settle_hook(server.settle)
+    injector = FaultInjector(settings.faults, clock, laser_device, robot, server, protocol.laser.prf_hz)
+    return SimDevices(clock, world, robot, laser, trigger, scanner, laser_device, trigger_device, server, injector,
+                      closers)
+
+
+class SimPacedScanner:
+    """The real Vantage client, with the one thing a virtual clock needs from it.
+
+    On the lab's wall clock, waiting for a frame that never comes takes the wait's full timeout.
+    On the sim clock nothing can arrive while the waiting thread holds time still, so when the
+    simulated Vantage sent nothing decodable for this pulse the wait ends at once, and the
+    orchestrator's watchdog (in clock time) decides, exactly as it would on the real rig.
+    """
+
+    def __init__(self, inner: VantageScanner, server: SimVantageServer, in_flight_timeout_s: float = 10.0):
+        self.inner, self.server = inner, server
+        self.in_flight_timeout_s = in_flight_timeout_s
+        self._delivered = 0
+
+    def connect(self) -> None:
+        self.inner.connect()
+
+    def close(self) -> None:
+        self.inner.close()
+
+    def stats(self) -> ScannerStats:
+        return self.inner.stats()
+
+    def next_frame(self, timeout_s: float) -> ChannelFrame:
+        if self.server.frames_sent_intact <= self._delivered:
+            raise DeviceTimeout("simulated Vantage: no frame for this pulse")
+        frame = self.inner.next_frame(timeout_s=max(timeout_s, self.in_flight_timeout_s))
+        self._delivered += 1
+        return frame

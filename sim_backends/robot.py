@@ -56,6 +56,7 @@ class SimRobot:
         self._protective_stop = False
         self._tcp_offset = TcpPose(0, 0, 0, 0, 0, 0)
         self._last_sample_ns = (clock.now_ns() // CONTROLLER_PERIOD_NS) * CONTROLLER_PERIOD_NS
+        self._stall_until_ns = 0
         self._lock = threading.Lock()
 
     # -- Robot -----------------------------------------------------------------------------------
@@ -141,7 +142,8 @@ class SimRobot:
         out: list[PoseSample] = []
         t = self._last_sample_ns + CONTROLLER_PERIOD_NS
         while t <= now:
-            out.append(PoseSample(t, self._pose(self.position_at(t)), controller_time_s=t / 1e9))
+            if t >= self._stall_until_ns:  # samples inside a stall never leave the controller
+                out.append(PoseSample(t, self._pose(self.position_at(t)), controller_time_s=t / 1e9))
             t += CONTROLLER_PERIOD_NS
         self._last_sample_ns = t - CONTROLLER_PERIOD_NS
         return out
@@ -155,6 +157,10 @@ class SimRobot:
     def motion_end_ns(self) -> int:
         with self._lock:
             return self._segments[-1].t_end_ns if self._segments else self._clock.now_ns()
+
+    def stall_poses(self, duration_s: float) -> None:
+        """Fault injection: the pose stream stops for `duration_s` (the arm keeps moving)."""
+        self._stall_until_ns = self._clock.now_ns() + int(duration_s * 1e9)
 
     def trip_protective_stop(self) -> None:
         """Fault injection: the controller stops the arm where it is."""

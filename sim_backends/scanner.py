@@ -72,6 +72,8 @@ class SimVantageServer:
         self.connections_accepted = 0
         self._refuse_pulses = 0
         self._corrupt_next: CorruptKind | None = None
+        self._skip_pulses = 0
+        self.frames_sent_intact = 0  # what a client can decode: the sim's count of frames in flight
 
     # -- lifecycle ----------------------------------------------------------------------------
 
@@ -124,6 +126,9 @@ class SimVantageServer:
                     except OSError:
                         self._refuse_pulses = 1  # the port is busy: try again at the next pulse
             conn = self._conn
+            if self._skip_pulses > 0:  # the acquisition is lost inside the scanner: a counter gap
+                self._skip_pulses -= 1
+                conn = None
             kind = self._corrupt_next if conn is not None else None
             if kind is not None:
                 self._corrupt_next = None
@@ -140,6 +145,8 @@ class SimVantageServer:
                 return
         with self._lock:
             self.frames_sent += 1
+            if kind is None:
+                self.frames_sent_intact += 1
 
     # -- faults -------------------------------------------------------------------------------
 
@@ -158,6 +165,22 @@ class SimVantageServer:
         with self._lock:
             self._refuse_pulses = n_pulses
         self.drop_client()
+
+    def skip_next(self, n_pulses: int) -> None:
+        """Lose the next `n_pulses` acquisitions (their frame numbers are used, nothing is sent)."""
+        with self._lock:
+            self._skip_pulses += max(0, n_pulses)
+
+    @property
+    def listening(self) -> bool:
+        with self._lock:
+            return self._listener is not None and self._refuse_pulses == 0
+
+    def settle(self, timeout_s: float = 5.0) -> None:
+        """A sim clock settle hook: once a client has connected, a listening server waits for it to
+        come back before virtual time moves on, so a reconnect lands at the same pulse every run."""
+        if self.connections_accepted > 0 and not self._stopped and self.listening:
+            self.wait_for_client(timeout_s)
 
     def corrupt_next(self, kind: CorruptKind) -> None:
         """Send the next frame that reaches a client damaged in this way, then carry on normally."""
