@@ -108,7 +108,7 @@ def test_a_few_dropped_frames_are_counted(tmp_path, read_mcap):
     result, mcap = run_with_faults(tmp_path, [{"kind": "frame_drop", "at_s": 1.0, "count": 3}])
     assert result.exit_code == 0, result.output
     rec = read_mcap(mcap)
-    assert [e.text for e in events(rec) if e.code == "frames_dropped"][0].startswith("3 frame(s) missing")
+    assert next(e.text for e in events(rec) if e.code == "frames_dropped").startswith("3 frame(s) missing")
 
 
 def test_same_faults_same_recording(tmp_path, read_mcap):
