@@ -11,6 +11,9 @@ class WallClock:
     def now_ns(self) -> int:
         return time.time_ns()
 
+    def wall_now_ns(self) -> int | None:
+        return time.time_ns()
+
     def sleep_until_ns(self, t_ns: int) -> None:
         delay_s = (t_ns - time.time_ns()) / 1e9
         if delay_s > 0:

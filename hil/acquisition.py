@@ -29,6 +29,7 @@ from hil.tracking.tracker import Tracker, TrackResult
 log = logging.getLogger(__name__)
 
 POLL_NS = 20_000_000  # how often motion is checked while no frames flow
+WAKE_AFTER_PULSE_NS = 1_000_000  # how long after the expected pulse the next frame is asked for
 
 
 class RunAborted(Exception):
@@ -49,6 +50,7 @@ class RunStats:
     dropped_frames: int = 0
     experiment_s: float = 0.0   # clock time from the start of the procedure to the safe state
     detect_s: list[float] = field(default_factory=list)
+    latency_ms: list[float] = field(default_factory=list)   # pulse to tracked tip, where the clock is real
 
 
 @dataclass
@@ -190,6 +192,8 @@ class Acquisition:
         received_ns = self.clock.now_ns()
         self._last_frame_ns = received_ns
         pulse = self._pulse_for(frame)
+        # wake just after the next pulse is due, so a frame waits for the tracker as little as possible
+        self._next_wake_ns = max(pulse.t_ns + self.period_ns + WAKE_AFTER_PULSE_NS, self._next_wake_ns - self.period_ns)
         self.drain_poses()
         self._check_laser()
         return self._process(frame, pulse, received_ns)
@@ -265,6 +269,9 @@ class Acquisition:
         wall0 = time.perf_counter()
         result = self.tracker.track(frame)
         self.stats.detect_s.append(time.perf_counter() - wall0)
+        wall_now = getattr(self.clock, "wall_now_ns", lambda: None)()
+        if wall_now is not None:  # pulse to tracked tip, on the wall clock (not meaningful in fast sim)
+            self.stats.latency_ms.append((wall_now - t) / 1e6)
         tip = result.tip
         log_ns = self.clock.now_ns()
         w = self.recorder.write

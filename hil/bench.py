@@ -8,8 +8,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import statistics
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -30,7 +32,8 @@ DEFAULT_RIG = Path(__file__).resolve().parents[1] / "protocols" / "sim_rig.yaml"
 def bench_detector(name: str, n_frames: int, seed: int = 0) -> dict[str, float]:
     geometry = ProbeGeometry()
     rng = np.random.default_rng(seed)
-    scenes = [random_scene(rng) for _ in range(n_frames)]
+    # one sound speed, as in an acquisition (the detector caches its delay tables per acquisition)
+    scenes = [dataclasses.replace(random_scene(rng), sound_speed_m_s=1540.0) for _ in range(n_frames)]
     data = render_frames(geometry, scenes, rng)
     detector = make_detector(name)
     times: list[float] = []
@@ -43,13 +46,51 @@ def bench_detector(name: str, n_frames: int, seed: int = 0) -> dict[str, float]:
     return {"median_ms": 1e3 * statistics.median(times), "p95_ms": 1e3 * times[int(0.95 * (len(times) - 1))]}
 
 
-def bench_protocol(protocol_path: Path, realtime: bool) -> dict[str, Any]:
+def _rss_mb() -> float:
+    """Resident memory of this process (Linux /proc), without a dependency for it."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def bench_protocol(protocol_path: Path, realtime: bool, cycles: int | None = None,
+                   sample_memory_s: float = 0.0) -> dict[str, Any]:
     protocol = load_protocol(protocol_path)
+    if cycles is not None:
+        protocol = protocol.model_copy(update={"sweep": protocol.sweep.model_copy(update={"cycles": cycles})})
+    memory: list[tuple[float, float]] = []
+    stop = threading.Event()
+
+    def sample() -> None:
+        t0 = time.monotonic()
+        while not stop.wait(sample_memory_s):
+            memory.append((time.monotonic() - t0, _rss_mb()))
+
+    sampler = threading.Thread(target=sample, daemon=True) if sample_memory_s > 0 else None
     with tempfile.TemporaryDirectory() as tmp:
         req = RunRequest(protocol_path, protocol, DEFAULT_RIG, load_rig(DEFAULT_RIG), None, Path(tmp) / "run", 0,
                          realtime)
-        result = execute_run(prepare_run(req))
-    return {
+        prepared = prepare_run(req)
+        if sampler:
+            sampler.start()
+        try:
+            result = execute_run(prepared)
+        finally:
+            stop.set()
+    latency = sorted(result.stats.latency_ms)
+    figures: dict[str, Any] = {}
+    if latency:
+        figures["latency_ms_median"] = round(statistics.median(latency), 2)
+        figures["latency_ms_p99"] = round(latency[int(0.99 * (len(latency) - 1))], 2)
+    if memory:
+        n = max(1, len(memory) // 10)
+        first, last = [m for _, m in memory[:n]], [m for _, m in memory[-n:]]
+        figures["rss_mb_first_tenth"] = round(statistics.mean(first), 1)
+        figures["rss_mb_last_tenth"] = round(statistics.mean(last), 1)
+        growth = figures["rss_mb_last_tenth"] / figures["rss_mb_first_tenth"] - 1
+        figures["rss_growth_percent"] = round(100 * growth, 1)
+    return figures | {
         "outcome": result.cause or "complete",
         "wall_s": round(result.wall_s, 2),
         "experiment_s": round(result.stats.experiment_s, 2),
@@ -64,7 +105,7 @@ def bench_protocol(protocol_path: Path, realtime: bool) -> dict[str, Any]:
 
 
 def run_benchmarks(n_frames: int, protocol_path: Path, realtime: bool = False, skip_run: bool = False,
-                   console: Console | None = None) -> dict[str, Any]:
+                   soak_minutes: float = 0.0, console: Console | None = None) -> dict[str, Any]:
     console = console or Console()
     figures: dict[str, Any] = {}
     figures["render_frames_per_s"] = round(bench_render(n_frames), 1)
@@ -73,18 +114,62 @@ def run_benchmarks(n_frames: int, protocol_path: Path, realtime: bool = False, s
     if not skip_run:
         figures["protocol_fast"] = bench_protocol(protocol_path, realtime=False)
         if realtime:
-            figures["protocol_realtime"] = bench_protocol(protocol_path, realtime=True)
+            figures["protocol_realtime"] = bench_protocol(protocol_path, realtime=True, sample_memory_s=1.0)
+    if soak_minutes > 0:
+        protocol = load_protocol(protocol_path)
+        cycle_s = 2 * (protocol.sweep.length_mm / protocol.sweep.speed_mm_s + protocol.sweep.speed_mm_s
+                       / protocol.sweep.accel_mm_s2)
+        cycles = max(1, round(soak_minutes * 60 / cycle_s))
+        figures["soak_realtime"] = bench_protocol(protocol_path, realtime=True, cycles=cycles, sample_memory_s=5.0)
     table = Table(title="hil bench", show_header=False)
     table.add_row("forward model (64 x 1024, one thread)", f"{figures['render_frames_per_s']:.0f} frames/s")
     table.add_row("forward model, batched", f"{figures['render_batch_frames_per_s']:.0f} frames/s")
     das = figures["das_detect"]
     table.add_row("delay-and-sum detector", f"{das['median_ms']:.2f} ms/frame median, {das['p95_ms']:.2f} p95")
-    runs = (("protocol_fast", "whole protocol, fast sim"), ("protocol_realtime", "whole protocol, --realtime"))
+    runs = (("protocol_fast", "whole protocol, fast sim"), ("protocol_realtime", "whole protocol, --realtime"),
+            ("soak_realtime", "soak, --realtime"))
     for key, label in runs:
         if key in figures:
             f = figures[key]
             table.add_row(label, f"{f['wall_s']} s wall for {f['experiment_s']} s of experiment "
                           f"({f['wall_over_experiment']}x), {f['frames']} frames at {f['frame_rate_hz']} Hz, "
-                          f"{f['dropped_frames']} dropped, {f['outcome']}")
+                          f"{f['dropped_frames']} dropped, {f['outcome']}"
+                          + (f"; latency median {f['latency_ms_median']} ms, p99 {f['latency_ms_p99']} ms"
+                             if "latency_ms_p99" in f else "")
+                          + (f"; memory {f['rss_mb_first_tenth']} -> {f['rss_mb_last_tenth']} MB "
+                             f"({f['rss_growth_percent']:+.1f} %)" if "rss_growth_percent" in f else ""))
     console.print(table)
     return figures
+
+
+def bench_rerun(protocol_path: Path, repeats: int = 2) -> dict[str, Any]:
+    """What writing OUT/recording.rrd costs against the fast-mode run that precedes it.
+
+    One fast simulated run (which writes its .rrd after the MCAP is closed, as every run does),
+    then the conversion timed again `repeats` times on the same recording; the fraction is the
+    median conversion time over the run's wall time without it (the target: under 0.2).
+    """
+    from hil.rerun_log import write_rrd
+
+    protocol = load_protocol(protocol_path)
+    with tempfile.TemporaryDirectory() as tmp:
+        req = RunRequest(protocol_path, protocol, DEFAULT_RIG, load_rig(DEFAULT_RIG), None, Path(tmp) / "run", 0,
+                         False)
+        result = execute_run(prepare_run(req))
+        mcap = result.out_dir / "recording.mcap"
+        in_run = float(result.report.get("rerun_write_s") or 0.0)
+        times = [in_run]
+        for k in range(repeats):
+            t0 = time.perf_counter()
+            write_rrd(mcap, Path(tmp) / f"again{k}.rrd")
+            times.append(time.perf_counter() - t0)
+        rrd_mb = (result.out_dir / "recording.rrd").stat().st_size / 1e6 if in_run else 0.0
+        mcap_mb = mcap.stat().st_size / 1e6
+    run_s = result.wall_s - in_run
+    write_s = statistics.median(times)
+    return {
+        "frames": result.stats.frames, "run_wall_s_without_rrd": round(run_s, 2),
+        "rrd_write_s": round(write_s, 3), "rrd_write_s_all": [round(t, 3) for t in times],
+        "fraction_of_run": round(write_s / max(run_s, 1e-9), 3), "rrd_mb": round(rrd_mb, 1),
+        "mcap_mb": round(mcap_mb, 1),
+    }

@@ -116,12 +116,14 @@ def bench(
         REPO_PROTOCOLS / "lateral_sweep.yaml"),
     realtime: Annotated[bool, typer.Option("--realtime", help="also run the protocol paced to the wall clock")] = False,
     skip_run: Annotated[bool, typer.Option("--skip-run", help="only the component figures")] = False,
+    soak_minutes: Annotated[float, typer.Option(help="also soak: this many minutes of --realtime sweeps")] = 0.0,
     json_out: Annotated[Path | None, typer.Option("--json", help="write the figures as JSON")] = None,
 ) -> None:
     """Measure the forward model, the detector and a whole simulated protocol run."""
     from hil.bench import run_benchmarks
 
-    figures = run_benchmarks(frames, protocol_path, realtime=realtime, skip_run=skip_run, console=console)
+    figures = run_benchmarks(frames, protocol_path, realtime=realtime, skip_run=skip_run,
+                             soak_minutes=soak_minutes, console=console)
     if json_out:
         json_out.write_text(json.dumps(figures, indent=2) + "\n")
 
@@ -197,6 +199,204 @@ def recover(
                   + (f" (the input was torn: {result.error})" if result.torn else " (the input was complete)"))
     if result.messages == 0:
         raise typer.Exit(EXIT_FAILED)
+
+
+@app.command()
+def doctor(
+    rig_path: Annotated[Path | None, typer.Option("--rig", help="rig YAML (default: the shipped sim rig)")] = None,
+) -> None:
+    """Connect to each device of a rig and report what is ready; nothing moves or emits."""
+    from hil.doctor import diagnose
+
+    _, rig, rig_file = _load_inputs(REPO_PROTOCOLS / "lateral_sweep.yaml", rig_path)
+    protocol = load_protocol(REPO_PROTOCOLS / "lateral_sweep.yaml")
+    checks = diagnose(rig, protocol)
+    table = Table(title=f"hil doctor: rig {rig.name} ({rig_file})")
+    table.add_column("device")
+    table.add_column("ready")
+    table.add_column("detail")
+    for c in checks:
+        table.add_row(c.device, "[green]yes[/]" if c.ready else "[red]no[/]", c.detail)
+    console.print(table)
+    raise typer.Exit(EXIT_OK if all(c.ready for c in checks) else EXIT_FAILED)
+
+
+@app.command()
+def dataset(
+    out: Annotated[Path, typer.Option(help="dataset folder to write (manifest.json + .npz shards)")],
+    frames: Annotated[int, typer.Option(help="number of frames")] = 20000,
+    seed: Annotated[int, typer.Option(help="random seed (shard k uses default_rng([seed, k]))")] = 0,
+    variant: Annotated[str, typer.Option(help="amplitude_aware (Table I) or point_source (0.1 mm)")] = (
+        "amplitude_aware"),
+    shard_frames: Annotated[int, typer.Option(help="frames per shard")] = 2000,
+) -> None:
+    """Render a simulated training or test set for the learned detector."""
+    from hil.tracking.learned.commands import dataset_command
+
+    dataset_command(out, frames, seed, variant, shard_frames, console, _bad_input)
+
+
+@app.command()
+def train(
+    data: Annotated[Path, typer.Option(help="dataset folder (hil dataset)")],
+    out: Annotated[Path, typer.Option(help="weights file to write (.pt; a .sha256 is written beside it)")],
+    seed: Annotated[int, typer.Option(help="random seed")] = 0,
+    epochs: Annotated[float, typer.Option(help="passes over the data (fractions allowed)")] = 4.0,
+    batch_size: Annotated[int, typer.Option(help="frames per step and process")] = 32,
+    lr: Annotated[float, typer.Option(help="peak learning rate (one-cycle schedule)")] = 3e-3,
+    max_frames: Annotated[int | None, typer.Option(help="use only the first N frames")] = None,
+    threads: Annotated[int, typer.Option(help="torch CPU threads")] = 2,
+    checkpoint_every: Annotated[int, typer.Option(help="also write OUT.partial.pt every N steps")] = 0,
+) -> None:
+    """Train the learned detector (CUDA when available; DDP when launched by torchrun)."""
+    from hil.tracking.learned.commands import train_command
+
+    train_command(data, out, seed, epochs, batch_size, lr, max_frames, threads, checkpoint_every, console,
+                  _bad_input)
+
+
+@app.command()
+def detect(
+    frames: Annotated[Path, typer.Argument(metavar="FRAMES.npz", help="channel_data [N, samples, channels], fs_hz, "
+                                           "sound_speed_m_s, element_pitch_m, optional t0_s")],
+    out: Annotated[Path, typer.Option(help="DETECTIONS.jsonl to write, one line per frame")],
+    detector: Annotated[str, typer.Option(help="detector name (registry)")] = "amplitude_aware",
+) -> None:
+    """Run a detector and the selection rule on recorded frames."""
+    from hil.tracking.learned.commands import detect_command
+
+    detect_command(frames, out, detector, console, _bad_input)
+
+
+@app.command()
+def evaluate(
+    data: Annotated[Path | None, typer.Option(help="held-out test set (hil dataset); default: render one")] = None,
+    frames: Annotated[int, typer.Option(help="frames to render when no --data is given")] = 1000,
+    seed: Annotated[int, typer.Option(help="seed of the rendered test set")] = 12345,
+    detectors: Annotated[str, typer.Option(help="comma-separated detector names")] = (
+        "amplitude_aware,point_source,das,proximal"),
+    json_out: Annotated[Path | None, typer.Option("--json", help="write the figures as JSON")] = None,
+) -> None:
+    """Score detectors on a simulated test set: recall, artifact-as-tip rate, errors by aperture and SNR."""
+    from hil.tracking.learned.commands import evaluate_command
+
+    evaluate_command(data, frames, seed, detectors, json_out, console, _bad_input)
+
+
+# -- inspecting runs: hil view / hil report / hil replay (hil/rerun_log.py, hil/report.py, hil/replay.py) --
+
+
+def _rrd_for(run_path: Path) -> Path:
+    """RUN (a run folder, an .rrd or an .mcap) -> an .rrd, converted from the MCAP when there is none."""
+    if run_path.is_dir():
+        rrd, mcap = run_path / "recording.rrd", run_path / "recording.mcap"
+    elif run_path.suffix == ".rrd":
+        rrd, mcap = run_path, run_path.with_suffix(".mcap")
+    elif run_path.suffix == ".mcap":
+        rrd, mcap = run_path.with_suffix(".rrd"), run_path
+    else:
+        raise _bad_input(f"{run_path}: expected a run folder, an .rrd or an .mcap recording")
+    if rrd.is_file() and (not mcap.is_file() or rrd.stat().st_mtime >= mcap.stat().st_mtime):
+        return rrd
+    if not mcap.is_file():
+        raise _bad_input(f"{run_path}: no recording.rrd or recording.mcap there")
+    from hil.rerun_log import write_rrd
+
+    with console.status(f"converting {mcap} to {rrd.name}"):
+        try:
+            return write_rrd(mcap, rrd)
+        except Exception as exc:
+            raise _bad_input(f"{mcap}: cannot be converted: {type(exc).__name__}: {exc}") from None
+
+
+@app.command()
+def view(
+    run_path: Annotated[Path, typer.Argument(metavar="RUN", help="run folder, .rrd or .mcap")],
+    web: Annotated[bool, typer.Option("--web", help="serve the web viewer on localhost (no display needed)")] = False,
+    port: Annotated[int, typer.Option(help="web viewer HTTP port (with --web)")] = 9090,
+) -> None:
+    """Open the Rerun viewer on a run (its .rrd, converted from its MCAP when there is none)."""
+    import shutil
+    import subprocess
+
+    if not run_path.exists():
+        raise _bad_input(f"{run_path}: no such run folder or file")
+    rrd = _rrd_for(run_path)
+    exe = Path(sys.executable).with_name("rerun")
+    rerun_cli = str(exe) if exe.is_file() else shutil.which("rerun")
+    if rerun_cli is None:
+        raise _bad_input("the `rerun` command (rerun-sdk) is not installed")
+    if web:
+        cmd = [rerun_cli, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(port), str(rrd)]
+        console.print(f"serving {rrd} — open [bold]http://127.0.0.1:{port}[/] (Ctrl-C to stop)")
+    else:
+        cmd = [rerun_cli, str(rrd)]
+    try:
+        rc = subprocess.call(cmd)
+    except KeyboardInterrupt:
+        rc = 0
+    raise typer.Exit(EXIT_OK if rc in (0, -2, 130) else EXIT_FAILED)
+
+
+@app.command()
+def report(
+    runs: Annotated[list[Path], typer.Argument(metavar="RUN...", help="run folders or .mcap recordings")],
+    out: Annotated[Path | None, typer.Option(help="output folder (default: the run folder, or ./report)")] = None,
+) -> None:
+    """report.md + PNG figures from the recording(s) alone; several runs side by side."""
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    from hil.report import resolve_recording, write_report_md
+
+    try:
+        recordings = [resolve_recording(r) for r in runs]
+    except ValueError as exc:
+        raise _bad_input(str(exc)) from None
+    out_dir = out or (recordings[0].parent if len(recordings) == 1 else Path("report"))
+    with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), console=console,
+                  transient=True) as bar:
+        task = bar.add_task("report", total=None)
+        try:
+            path = write_report_md(recordings, out_dir, progress=lambda text: bar.update(task, description=text))
+        except (ValueError, KeyError) as exc:
+            raise _bad_input(f"cannot score the recording: {exc}") from None
+    console.print(f"wrote {path} and its figures")
+
+
+@app.command()
+def replay(
+    run_path: Annotated[Path, typer.Argument(metavar="RUN", help="run folder or .mcap recording")],
+    detector: Annotated[str | None, typer.Option(help="registered detector (default: the recorded one)")] = None,
+    out: Annotated[Path | None, typer.Option(help="output folder (default RUN-replay-<detector>)")] = None,
+    min_score: Annotated[float | None, typer.Option(help="validity: score needed in each window frame")] = None,
+    window_frames: Annotated[int | None, typer.Option(help="validity: frames in the window")] = None,
+    max_motion_mm: Annotated[float | None, typer.Option(help="validity: motion allowed across the window")] = None,
+) -> None:
+    """Re-run the tracking on a recording's frames; a new recording and report are written."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from hil.replay import replay_run
+    from hil.report import resolve_recording
+
+    try:
+        source = resolve_recording(run_path)
+    except ValueError as exc:
+        raise _bad_input(str(exc)) from None
+    validity = {k: v for k, v in (("min_score", min_score), ("window_frames", window_frames),
+                                  ("max_motion_mm", max_motion_mm)) if v is not None}
+    out_dir = out or source.parent.with_name(f"{source.parent.name}-replay-{detector or 'same'}")
+    with Progress(TextColumn("[bold]replaying"), BarColumn(), TextColumn("{task.completed}/{task.total} frames"),
+                  TimeElapsedColumn(), console=console, transient=True) as bar:
+        task = bar.add_task("replay", total=None)
+        try:
+            result = replay_run(source, out_dir, detector=detector, validity=validity or None,
+                                progress=lambda done, total: bar.update(task, completed=done, total=total or None))
+        except ConfigError as exc:
+            raise _bad_input(str(exc)) from None
+    _print_summary(result, out_dir, None, 0.0)
+
+
+# -- end of inspecting runs --
 
 
 def main() -> None:

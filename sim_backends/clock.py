@@ -56,6 +56,12 @@ class SimClock:
     def now_ns(self) -> int:
         return self._now_ns
 
+    def wall_now_ns(self) -> int | None:
+        """Where the wall clock is on the virtual timeline (real time only): for latency figures."""
+        if not self.realtime:
+            return None
+        return self._start_ns + (time.monotonic_ns() - self._wall_anchor_ns)
+
     def call_at(self, t_ns: int, fn: Callable[[int], None]) -> _Timer:
         """Run `fn(t_ns)` when the clock reaches `t_ns` (in the thread that advances it)."""
         timer = _Timer(t_ns, next(self._seq), fn)
