@@ -23,11 +23,14 @@ x = max(z - z0, 0); it keeps rising, so a stronger source outranks a weaker one.
 coherence factor |sum z_i| / sum |z_i| at the fine image's maximum, near 1 for a waveform that
 follows a point's arrival curve, about 0.25-0.4 for the best noise peak of a frame and for
 sidelobes and grating lobes; mapped linearly from `score_coherence`. Pure noise scores below
-0.05; a tip at the study's lowest SNR (-5 dB) above 0.99.
+0.05; a tip at the study's lowest SNR (-5 dB) above 0.99. Last, each score is scaled by the
+blob's contrast relative to the frame's strongest blob, so a weak artifact never outranks the
+tip on confidence alone (which the selection rule relies on where amplitude is 0).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -332,6 +335,7 @@ class DelayAndSumDetector:
         t = self._tables_for(_Acquisition.of(frame))
         iq = self._baseband(frame, t)
         detections: list[Detection] = []
+        contrasts: list[float] = []
         near = cfg.min_separation_m / 2
 
         def taken(x: float, z: float) -> bool:
@@ -346,9 +350,14 @@ class DelayAndSumDetector:
                 continue
             amplitude = signal_amplitude(frame, fx, fz, centre_frequency_hz=cfg.centre_frequency_hz)
             detections.append(Detection("source", fx, fz, self._score(contrast, coherence), amplitude))
+            contrasts.append(contrast)
             if len(detections) == cfg.max_detections:
                 break
-        return detections
+        # A score is a confidence that this is *the* tip: a blob a third as bright as the frame's
+        # brightest is a third as likely to be it, however far it stands out of the noise.
+        strongest = max(contrasts, default=0.0)
+        return [dataclasses.replace(d, score=d.score * min(1.0, c / strongest)) if strongest > 0 else d
+                for d, c in zip(detections, contrasts, strict=True)]
 
 
 def bench(n_frames: int = 200, seed: int = 0) -> dict[str, float]:
