@@ -147,9 +147,10 @@ def bench_rerun(protocol_path: Path, repeats: int = 2) -> dict[str, Any]:
 
     One fast simulated run (which writes its .rrd after the MCAP is closed, as every run does),
     then the conversion timed again `repeats` times on the same recording; the fraction is the
-    median conversion time over the run's wall time without it (the target: under 0.2).
+    median conversion time plus the import of rerun over the run's wall time without either
+    (the target: under 0.2).
     """
-    from hil.rerun_log import write_rrd
+    from hil.rerun_log import RUN_MAX_BEAMFORMED, write_rrd
 
     protocol = load_protocol(protocol_path)
     with tempfile.TemporaryDirectory() as tmp:
@@ -161,15 +162,24 @@ def bench_rerun(protocol_path: Path, repeats: int = 2) -> dict[str, Any]:
         times = [in_run]
         for k in range(repeats):
             t0 = time.perf_counter()
-            write_rrd(mcap, Path(tmp) / f"again{k}.rrd")
+            write_rrd(mcap, Path(tmp) / f"again{k}.rrd", max_beamformed=RUN_MAX_BEAMFORMED)
             times.append(time.perf_counter() - t0)
         rrd_mb = (result.out_dir / "recording.rrd").stat().st_size / 1e6 if in_run else 0.0
         mcap_mb = mcap.stat().st_size / 1e6
+    import subprocess
+    import sys
+
+    # importing rerun happens once per run, in the run's process: timed in a fresh one
+    probe = ("import time; import hil.session; t = time.perf_counter(); import hil.rerun_log; "
+             "print(time.perf_counter() - t)")
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=False)
+    import_s = float(done.stdout.strip() or 0.0) if done.returncode == 0 else 0.0
     run_s = result.wall_s - in_run
     write_s = statistics.median(times)
     return {
         "frames": result.stats.frames, "run_wall_s_without_rrd": round(run_s, 2),
         "rrd_write_s": round(write_s, 3), "rrd_write_s_all": [round(t, 3) for t in times],
-        "fraction_of_run": round(write_s / max(run_s, 1e-9), 3), "rrd_mb": round(rrd_mb, 1),
-        "mcap_mb": round(mcap_mb, 1),
+        "rerun_import_s": round(import_s, 3),
+        "fraction_of_run": round((write_s + import_s) / max(run_s - import_s, 1e-9), 3),
+        "rrd_mb": round(rrd_mb, 1), "mcap_mb": round(mcap_mb, 1),
     }

@@ -101,6 +101,11 @@ class WatchdogSpec(_Model):
     laser_check_s: float = Field(0.5, gt=0, le=60, description="how often the laser's status is read while emitting")
 
 
+class RecordingSpec(_Model):
+    previews: bool = Field(False, description="also record 8-bit previews of the channel data and the "
+                           "beamformed image (/scanner/channel_preview, /tracking/beamformed) for Foxglove")
+
+
 class Protocol(_Model):
     name: str
     description: str = ""
@@ -109,6 +114,7 @@ class Protocol(_Model):
     approach: ApproachSpec = ApproachSpec()
     tracking: TrackingSpec = TrackingSpec()
     watchdog: WatchdogSpec = WatchdogSpec()
+    recording: RecordingSpec = RecordingSpec()
     calibration: str | None = Field(None, description="calibration file, relative to the protocol file")
     max_calibration_residual_mm: float = Field(1.0, gt=0)
 

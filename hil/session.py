@@ -100,6 +100,10 @@ def execute_run(prep: PreparedRun, console: Console | None = None) -> RunResult:
                         progress=progress)
         if prep.calibration.source == "nominal":
             runner.event("warning", "no_calibration", "no calibration given: using the rig's nominal probe pose")
+        if req.protocol.recording.previews:  # -- Foxglove previews (hil/recording/previews.py) --
+            from hil.recording.previews import preview_listener
+
+            runner.acq.listeners.append(preview_listener(recorder, runner.acq.clock.now_ns))
         try:
             cause = runner.run()
         finally:
@@ -112,6 +116,14 @@ def execute_run(prep: PreparedRun, console: Console | None = None) -> RunResult:
         "dropped_frames": runner.stats.dropped_frames, "frames_without_pulse": runner.stats.frames_without_pulse,
         "detect_ms_median": _median_ms(runner.stats.detect_s),
     })
+    # -- Rerun recording beside the closed MCAP (hil/rerun_log.py); a failure is noted, never fatal --
+    try:
+        from hil.rerun_log import write_rrd_beside
+    except ImportError as exc:  # rerun-sdk missing: the MCAP is the recording of record
+        report.update({"rerun_recording": None, "rerun_error": f"rerun-sdk not importable: {exc}"})
+    else:
+        report.update(write_rrd_beside(mcap_path))
+    # -- end of the Rerun recording --
     write_report(req.out_dir / "report.json", report)
     return RunResult(req.out_dir, cause, report, runner.stats, time.perf_counter() - wall0)
 

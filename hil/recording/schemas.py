@@ -100,4 +100,7 @@ TOPIC_TYPES: dict[str, str] = {
     "/tracking/tip": "hil_msgs/TipEstimate",
     "/events": "hil_msgs/Event",
     "/sim/truth": "geometry_msgs/PointStamped",
+    # optional (protocol `recording: {previews: true}`): mono8 images Foxglove shows as they are
+    "/scanner/channel_preview": "sensor_msgs/Image",
+    "/tracking/beamformed": "sensor_msgs/Image",
 }

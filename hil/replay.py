@@ -1,0 +1,259 @@
+"""`hil replay`: a recording's frames played back through the tracking, with another detector or
+other thresholds, into a new recording and report.
+
+`RecordedScanner` is a scanner backend (the `drivers.interfaces.Scanner` protocol) that reads
+the frames of an MCAP file, from the sim or from the real rig alike. `replay_run` copies every
+recorded stream except the tracking (`/detection/detections`, `/tracking/tip`) into a new file,
+then re-tracks each frame and writes the new tracking with the original pulse stamps. Replayed
+with the same detector and thresholds it reproduces the original `/tracking/tip` byte for byte.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from drivers.interfaces import ChannelFrame, DeviceTimeout, ScannerError, ScannerStats
+from hil.config import ConfigError, Protocol
+
+TRACKING_TOPICS = ("/detection/detections", "/tracking/tip")
+PREVIEW_TOPICS = ("/scanner/channel_preview", "/tracking/beamformed")
+
+
+def _stamp_ns(header: Any) -> int:
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+@dataclass(frozen=True)
+class RecordedFrame:
+    frame: ChannelFrame
+    pulse_t_ns: int           # the recorded header stamp: the laser pulse time
+    log_time_ns: int          # when the host received the frame
+
+
+class RecordedScanner:
+    """Plays back `/scanner/channel_data` + `/scanner/frame_info` of a recording as a `Scanner`.
+
+    `next_frame` raises `DeviceTimeout` once the recording is exhausted; `last` is the latest
+    frame with its pulse stamp and log time.
+    """
+
+    def __init__(self, mcap_path: Path) -> None:
+        self.path = Path(mcap_path)
+        self._iter: Iterator[RecordedFrame] | None = None
+        self._stats = ScannerStats()
+        self._last_counter: int | None = None
+        self.last: RecordedFrame | None = None
+
+    def connect(self) -> None:
+        if not self.path.is_file():
+            raise ScannerError(f"{self.path}: no such recording")
+        self._iter = self._frames()
+
+    def close(self) -> None:
+        if self._iter is not None:
+            close = getattr(self._iter, "close", None)
+            if close is not None:
+                close()
+        self._iter = None
+
+    def next_frame(self, timeout_s: float) -> ChannelFrame:
+        if self._iter is None:
+            raise ScannerError("recorded scanner: not connected")
+        try:
+            rec = next(self._iter)
+        except StopIteration:
+            raise DeviceTimeout(f"{self.path}: end of the recording") from None
+        counter = rec.frame.frame_counter
+        if self._last_counter is not None and counter != self._last_counter + 1:
+            self._stats.frames_dropped += max(counter - self._last_counter - 1, 0)
+        self._last_counter = counter
+        self._stats.frames_received += 1
+        self.last = rec
+        return rec.frame
+
+    def stats(self) -> ScannerStats:
+        return self._stats
+
+    def __iter__(self) -> Iterator[RecordedFrame]:
+        while True:
+            try:
+                self.next_frame(0.0)
+            except DeviceTimeout:
+                return
+            assert self.last is not None
+            yield self.last
+
+    def _frames(self) -> Iterator[RecordedFrame]:
+        import numpy as np
+        from mcap.reader import make_reader
+        from mcap_ros2.decoder import DecoderFactory
+
+        pending_data: dict[int, tuple[Any, int]] = {}
+        pending_info: dict[int, Any] = {}
+        with self.path.open("rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _schema, channel, message, msg in reader.iter_decoded_messages(
+                    topics=["/scanner/channel_data", "/scanner/frame_info"], log_time_order=True):
+                t = _stamp_ns(msg.header)
+                if channel.topic == "/scanner/channel_data":
+                    pending_data[t] = (msg, message.log_time)
+                else:
+                    pending_info[t] = msg
+                if t in pending_data and t in pending_info:
+                    image, log_time = pending_data.pop(t)
+                    info = pending_info.pop(t)
+                    if image.encoding != "16SC1":
+                        raise ScannerError(f"{self.path}: channel data encoded {image.encoding!r}, expected 16SC1")
+                    dtype = ">i2" if image.is_bigendian else "<i2"
+                    samples = np.frombuffer(bytes(image.data), dtype=dtype).reshape(image.height, image.width)
+                    frame = ChannelFrame(samples.astype(np.int16), float(info.fs_hz), float(info.sound_speed_m_s),
+                                         float(info.element_pitch_m), float(info.t0_s), int(info.frame_counter),
+                                         int(info.pulse_id), int(info.scanner_stamp_ns))
+                    yield RecordedFrame(frame, t, int(log_time))
+
+
+def read_metadata(mcap_path: Path) -> dict[str, dict[str, str]]:
+    from mcap.reader import make_reader
+
+    with Path(mcap_path).open("rb") as f:
+        return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+
+
+def recorded_protocol(metadata: dict[str, dict[str, str]], source: Path) -> Protocol:
+    """The protocol a recording was made with, from its `hil.run` metadata record."""
+    text = metadata.get("hil.run", {}).get("protocol")
+    if not text:
+        raise ConfigError(f"{source}: no hil.run metadata with the protocol: not a hil recording")
+    try:
+        return Protocol.model_validate(yaml.safe_load(text))
+    except Exception as exc:
+        raise ConfigError(f"{source}: the recorded protocol does not load: {exc}") from exc
+
+
+def _to_dict(obj: Any) -> Any:
+    """A decoded ROS 2 message back into the plain-dict shape the writer takes."""
+    slots = getattr(obj, "__slots__", None)
+    if slots is not None and not isinstance(obj, (bytes, str)):
+        return {k: _to_dict(getattr(obj, k)) for k in slots}
+    if isinstance(obj, list):
+        return [_to_dict(v) for v in obj]
+    return obj
+
+
+def replay_run(source: Path, out_dir: Path, detector: str | None = None,
+               validity: dict[str, Any] | None = None,
+               progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Re-track a recording into OUT/recording.mcap (+ report.json, recording.rrd); the report.
+
+    `detector` names a registered detector (default: the recorded one); `validity` overrides
+    fields of `tracking.validity` (window_frames, min_score, max_motion_mm).
+    """
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from hil.recording import messages as msg
+    from hil.recording.schemas import TOPIC_TYPES
+    from hil.recording.writer import Recorder
+    from hil.rerun_log import write_rrd_beside
+    from hil.scoring import score_recording, write_report
+    from hil.tracking.registry import make_detector
+    from hil.tracking.tracker import Tracker
+
+    source = Path(source)
+    if not source.is_file():
+        raise ConfigError(f"{source}: no such recording")
+    metadata = read_metadata(source)
+    protocol = recorded_protocol(metadata, source)
+    tracking = protocol.tracking
+    if detector is not None:
+        tracking = tracking.model_copy(update={"detector": detector})
+    if validity:
+        unknown = set(validity) - set(type(tracking.validity).model_fields)
+        if unknown:
+            raise ConfigError(f"validity: unknown field(s) {', '.join(sorted(unknown))}")
+        tracking = tracking.model_copy(update={"validity": tracking.validity.model_validate(
+            {**tracking.validity.model_dump(), **validity})})
+    det = make_detector(tracking.detector)
+    out_dir = Path(out_dir)
+    mcap_path = out_dir / "recording.mcap"
+    if mcap_path.exists():
+        raise ConfigError(f"{mcap_path}: already exists; choose another --out (nothing is overwritten)")
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    recorder = Recorder(mcap_path)
+    try:
+        run_meta = dict(metadata.get("hil.run", {}))
+        run_meta.update(detector=det.name, model_checksum=str(getattr(det, "checksum", "")))
+        recorder.add_metadata("hil.run", run_meta)
+        for name, data in metadata.items():
+            if name != "hil.run":
+                recorder.add_metadata(name, data)
+        recorder.add_metadata("hil.replay", {
+            "source": str(source.resolve()), "source_sha256": _sha256(source),
+            "source_detector": metadata.get("hil.run", {}).get("detector", ""),
+            "tracking": json.dumps(tracking.model_dump()),
+        })
+        # every recorded stream but the tracking (and the previews, which followed the old tracking)
+        skip = set(TRACKING_TOPICS) | set(PREVIEW_TOPICS)
+        with source.open("rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            topics = [t for t in TOPIC_TYPES if t not in skip]
+            for _schema, channel, message, decoded in reader.iter_decoded_messages(topics=topics,
+                                                                                  log_time_order=True):
+                recorder.write(channel.topic, _to_dict(decoded), message.log_time)
+        # the tracking, re-run frame by frame on the recorded frames
+        tracker = Tracker(det, tracking)
+        scanner = RecordedScanner(source)
+        scanner.connect()
+        total = _count_frames(source)
+        last_counter: int | None = None
+        try:
+            for k, rec in enumerate(scanner):
+                counter = rec.frame.frame_counter
+                if last_counter is not None and counter != last_counter + 1:
+                    tracker.reset()        # as the acquisition does after a gap
+                last_counter = counter
+                result = tracker.track(rec.frame)
+                t = rec.pulse_t_ns
+                recorder.write("/detection/detections",
+                               msg.detections(t, counter, result.tip.detector, result.detections), rec.log_time_ns)
+                recorder.write("/tracking/tip", msg.tip_estimate(t, result.tip), rec.log_time_ns)
+                if progress is not None:
+                    progress(k + 1, total)
+        finally:
+            scanner.close()
+    finally:
+        recorder.close()
+    report = score_recording(mcap_path)
+    report.update({"outcome": "complete", "cause": None, "protocol": protocol.name, "replay_of": str(source),
+                   "recording": str(mcap_path), "recording_sha256": _sha256(mcap_path),
+                   "tracking": tracking.model_dump()})
+    report.update(write_rrd_beside(mcap_path))
+    write_report(out_dir / "report.json", report)
+    return report
+
+
+def _count_frames(path: Path) -> int:
+    from mcap.reader import make_reader
+
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    if summary is None or summary.statistics is None:
+        return 0
+    ids = [c.id for c in summary.channels.values() if c.topic == "/scanner/channel_data"]
+    return sum(summary.statistics.channel_message_counts.get(i, 0) for i in ids)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
