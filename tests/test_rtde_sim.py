@@ -10,6 +10,9 @@ from __future__ import annotations
 import errno
 import itertools
 import math
+import socket
+import struct
+import threading
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -19,7 +22,8 @@ import pytest
 rtde_receive = pytest.importorskip("rtde_receive")
 
 from drivers.clock import WallClock  # noqa: E402
-from drivers.interfaces import RobotFault, TcpPose  # noqa: E402
+from drivers.interfaces import PoseSample, RobotFault, TcpPose  # noqa: E402
+from drivers.robot import ur5e  # noqa: E402
 from drivers.robot.ur5e import UR5eRobot  # noqa: E402
 from sim_backends.rtde_controller import (  # noqa: E402
     RUNTIME_STATE_PAUSED,
@@ -276,24 +280,131 @@ def test_ur5e_driver_streams_pose_samples_through_ur_rtde(controller: Any, robot
     assert -0.01 < lag_s < 0.1
 
 
-def test_ur5e_driver_sees_the_link_drop_and_the_stream_stall(controller: Any, robot: Any) -> None:
-    """What the driver does today when the controller drops it: it reports the link down and the
-    stream stops (the safety layer's pose-stall watchdog must catch it); it does not reconnect.
+def check_fresh_samples(ur: UR5eRobot, after_s: float, duration_s: float = 0.3) -> list[PoseSample]:
+    """The stream is live again: new samples after `after_s`, on the grid, on the host clock.
 
-    Once UR5eRobot reconnects its receive interface, this test should instead expect the stream
-    to resume: `ur.state().connected` again within a second, fresh samples from `drain_poses()`,
-    `ctl.connections == 2`.
+    Coverage is the business of the streaming test above (and suffers first when the host is
+    loaded); here it is enough that packages keep coming, in order.
     """
+    ur.drain_poses()
+    time.sleep(duration_s)
+    samples = ur.drain_poses()
+    stamps = [s.controller_time_s for s in samples]
+    assert len(stamps) > 5
+    assert stamps[0] > after_s
+    for a, b in itertools.pairwise(stamps):
+        tick = (b - a) / PERIOD_S
+        assert tick >= 1 - 1e-6 and tick == pytest.approx(round(tick), abs=1e-6)
+    assert all(a.t_ns < b.t_ns for a, b in itertools.pairwise(samples))
+    for s in samples:
+        assert tuple(s.pose) == pytest.approx(sweep(s.controller_time_s), abs=1e-12)  # no empty packages
+        assert s.t_ns == round(s.controller_time_s * 1e9) + ur.clock_offset_ns
+    return samples
+
+
+def test_ur5e_driver_reconnects_after_the_controller_drops_it(controller: Any, robot: Any) -> None:
+    """The controller drops the link: the driver reconnects its receive interface by itself and
+    the stream resumes. A controller that is away for a while (stopped) is probed with a backoff
+    while the rest of the process keeps answering; the stream resumes once it is back."""
     ctl = controller(3, pose_fn=sweep, control_ports=False)
     ur = robot(ctl.host)
     ur.connect()
-    time.sleep(0.05)
+    assert wait_for(lambda: len(ur.drain_poses()) > 0)
+    assert (ur.link_losses, ur.reconnects) == (0, 0)
+
+    # a short hiccup: the link drops, the port stays open
+    last_s = ctl.timestamp_s()
     ctl.drop_connections()
+    assert wait_for(lambda: ur.reconnects == 1, timeout_s=5.0)
+    assert wait_for(lambda: ur.state().connected)
+    check_fresh_samples(ur, last_s)
+    assert (ur.link_losses, ur.reconnects) == (1, 1)  # (ctl.connections also counts the port probes)
+
+    # away for a while: the port is closed, every probe is refused
+    ctl.stop()
+    assert wait_for(lambda: ur.link_losses == 2)
     assert wait_for(lambda: not ur.state().connected)
-    ur.drain_poses()
-    time.sleep(0.1)
-    assert ur.drain_poses() == []
-    assert ctl.connections == 1
+    ur.drain_poses()  # what arrived before the link went down
+    slowest_s = 0.0
+    end = time.monotonic() + 0.5
+    while time.monotonic() < end:
+        started = time.monotonic()
+        assert ur.drain_poses() == []
+        assert not ur.state().connected
+        slowest_s = max(slowest_s, time.monotonic() - started)
+        time.sleep(0.01)
+    assert slowest_s < 0.3  # nothing blocks the process while the poller probes
+    assert ur.reconnects == 1
+
+    last_s = ctl.timestamp_s()
+    ctl.start()
+    assert wait_for(lambda: ur.reconnects == 2, timeout_s=5.0)  # the backoff is at most 1 s
+    assert wait_for(lambda: ur.state().connected)
+    check_fresh_samples(ur, last_s)
+    assert (ur.link_losses, ur.reconnects) == (2, 2)
+
+
+class ResettingPort:
+    """Something on the RTDE port that accepts and resets at once: a controller half shut down."""
+
+    def __init__(self, host: str) -> None:
+        self.accepted = 0
+        self._sock = socket.socket()
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._sock.bind((host, 30004))
+        self._sock.listen(8)
+        self._sock.settimeout(0.01)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self._sock.accept()
+            except TimeoutError:
+                continue
+            self.accepted += 1
+            conn.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))  # RST
+            conn.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._sock.close()
+
+
+def test_ur5e_driver_survives_a_reconnect_that_fails_half_way(controller: Any, robot: Any) -> None:
+    """ur_rtde's reconnect() connects, then the peer resets the link mid-handshake: ur_rtde still
+    reports itself connected, and disconnecting it then would abort the process. The driver keeps
+    retrying and heals once the controller is back; a second driver closed while half-open keeps
+    its interface alive instead (this test finishing at all shows the process was not aborted)."""
+    ctl = controller(5, pose_fn=sweep, control_ports=False)
+    ur = robot(ctl.host)
+    ur.connect()
+    assert wait_for(lambda: len(ur.drain_poses()) > 0)
+    ctl.stop()
+    port = ResettingPort(ctl.host)
+    try:
+        assert wait_for(lambda: port.accepted >= 4, timeout_s=5.0)  # probes and half-way reconnects
+        assert ur.link_losses == 1 and ur.reconnects == 0
+        assert not ur.state().connected
+    finally:
+        port.close()
+    last_s = ctl.timestamp_s()
+    ctl.start()
+    assert wait_for(lambda: ur.reconnects == 1, timeout_s=5.0)
+    check_fresh_samples(ur, last_s)
+
+    ctl.stop()
+    port = ResettingPort(ctl.host)
+    try:
+        assert wait_for(lambda: port.accepted >= 2, timeout_s=5.0)
+        kept = len(ur5e._UNRELEASABLE)
+        ur.close()  # half-open now: not disconnected, kept
+        assert len(ur5e._UNRELEASABLE) == kept + 1
+    finally:
+        port.close()
 
 
 def test_ur5e_driver_commands_through_ur_rtde_control(controller: Any) -> None:

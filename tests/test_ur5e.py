@@ -6,8 +6,10 @@ poller's handling of repeated and fresh packages is checked deterministically.
 
 from __future__ import annotations
 
+import logging
 import math
 import re
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -68,6 +70,11 @@ class FakeReceive:
         self.connected = True
         self.disconnects = 0
         self.status_reads = 0
+        self.reconnect_calls = 0
+        self.reconnect_raises: Exception | None = None
+        self.reconnect_raises_forever = False
+        self.half_open_on_raise = False  # ur_rtde after a failed handshake: isConnected() stays True
+        self.disconnect_raises: Exception | None = None
         self._scripted: Iterator[float] | None = iter(timestamps_s) if timestamps_s else None
 
     def advance(self, dt_s: float = 0.002, dx_m: float = 0.001) -> None:
@@ -101,8 +108,35 @@ class FakeReceive:
     def isConnected(self) -> bool:
         return self.connected
 
+    def reconnect(self) -> bool:
+        """Like ur_rtde's: connected again, with an empty state (stamp 0, all-zero pose) until a package."""
+        with self.lock:
+            self.reconnect_calls += 1
+            if self.reconnect_raises is not None:
+                exc = self.reconnect_raises
+                if not self.reconnect_raises_forever:
+                    self.reconnect_raises = None
+                self.connected = self.half_open_on_raise
+                raise exc
+            self.t_s = 0.0
+            self.pose = [0.0] * 6
+            self.connected = True
+            return True
+
+    def drop(self) -> None:
+        """The controller closed the link: ur_rtde keeps the last package and reports it disconnected."""
+        self.connected = False
+
+    def deliver(self, t_s: float, pose: TcpPose = START) -> None:
+        """A package arrives (after a reconnect: the first one, on a clock that may have restarted)."""
+        with self.lock:
+            self.t_s = t_s
+            self.pose = list(pose)
+
     def disconnect(self) -> None:
         self.disconnects += 1
+        if self.disconnect_raises is not None:
+            raise self.disconnect_raises
         self.connected = False
 
     def wait_polled(self, timeout_s: float = 1.0) -> None:
@@ -182,6 +216,15 @@ class Rig:
         self.ctrl = FakeControl(self.rx)
         self.clock = clock or FakeClock()
         self.factory_args: dict[str, tuple[Any, ...]] = {}
+        self.probes = 0
+        self.probe_failures_left = 0  # the RTDE port refuses this many probes, then answers
+
+        def port_probe(host: str) -> None:
+            assert host == HOST
+            self.probes += 1
+            if self.probe_failures_left > 0:
+                self.probe_failures_left -= 1
+                raise ConnectionRefusedError(111, "Connection refused")
 
         def control_factory(host: str) -> FakeControl:
             self.factory_args["control"] = (host,)
@@ -192,7 +235,7 @@ class Rig:
             return self.rx
 
         self.robot = UR5eRobot(HOST, self.clock, control_factory=control_factory,
-                               receive_factory=receive_factory)
+                               receive_factory=receive_factory, port_probe=port_probe)
 
 
 @pytest.fixture
@@ -205,6 +248,31 @@ def rig() -> Iterator[Rig]:
 
 def _poller_threads() -> list[threading.Thread]:
     return [t for t in threading.enumerate() if t.name.startswith("ur5e-poses")]
+
+
+def _wait_until(cond: Callable[[], bool], timeout_s: float = 2.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not met in time")
+        time.sleep(0.0005)
+
+
+class RecordingEvent(threading.Event):
+    """The poller's stop event, recording each reconnect backoff and cutting it short.
+
+    Waits shorter than the smallest backoff (the poll period) run as usual.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.backoffs_s: list[float] = []
+
+    def wait(self, timeout: float | None = None) -> bool:
+        if timeout is not None and timeout >= ur5e._RECONNECT_MIN_S:
+            self.backoffs_s.append(timeout)
+            timeout = 0.001
+        return super().wait(timeout)
 
 
 # -- connect, clock offset, pose stream ------------------------------------------------------
@@ -324,6 +392,187 @@ def test_commands_before_connect_raise_device_error() -> None:
         robot.tcp_pose()
     robot.stop()  # safe in any state
     assert robot.state().connected is False
+
+
+def test_poller_skips_empty_packages() -> None:
+    # ur_rtde reads stamp 0 and an all-zero pose until a package is in: never a sample.
+    rx = FakeReceive(timestamps_s=[CONTROLLER_T0_S] * 8 + [0.0])  # connect's offset reads, then empty
+    r = Rig(receive=rx)
+    r.robot.connect()
+    try:
+        rx.pose = [0.0] * 6
+        rx.wait_polled()
+        rx.wait_polled()
+        assert r.robot.drain_poses() == []
+        rx.deliver(0.002)
+        rx.wait_polled()
+        assert [s.controller_time_s for s in r.robot.drain_poses()] == [0.002]
+    finally:
+        r.robot.close()
+
+
+# -- link loss and reconnect -----------------------------------------------------------------
+
+
+def test_link_loss_reconnects_and_reestimates_the_offset(rig: Rig, caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO, logger=ur5e.__name__)
+    rig.rx.wait_polled()
+    assert [s.controller_time_s for s in rig.robot.drain_poses()] == [100.0]
+    assert rig.robot.state().connected
+    assert (rig.robot.link_losses, rig.robot.reconnects) == (0, 0)
+
+    rig.rx.drop()
+    _wait_until(lambda: rig.rx.reconnect_calls == 1)
+    assert rig.robot.link_losses == 1 and rig.probes >= 1
+    # Reconnected, but no package yet: nothing is sampled, the link does not count as back.
+    for _ in range(3):
+        rig.rx.wait_polled()
+    assert rig.robot.drain_poses() == []
+    assert rig.robot.reconnects == 0
+    assert not rig.robot.state().connected
+
+    # The controller rebooted: its clock restarted at 5 s, while the host's moved on by a minute.
+    rig.clock.t_ns = HOST_T0_NS + 60_000_000_000
+    rig.rx.deliver(5.0)
+    _wait_until(lambda: rig.robot.reconnects == 1)
+    new_offset_ns = HOST_T0_NS + 60_000_000_000 - 5_000_000_000
+    assert rig.robot.clock_offset_ns == new_offset_ns
+    rig.rx.wait_polled()
+    rig.rx.advance()
+    rig.rx.wait_polled()
+    samples = rig.robot.drain_poses()
+    # The first stamps after the reboot are far below the last one before it, and still sampled.
+    assert [s.controller_time_s for s in samples] == [5.0, 5.002]
+    assert [s.t_ns for s in samples] == [5_000_000_000 + new_offset_ns, 5_002_000_000 + new_offset_ns]
+    assert all(s.pose != TcpPose(0, 0, 0, 0, 0, 0) for s in samples)
+    assert rig.robot.samples_missed == 0  # the gap across the reboot is not a run of missed packages
+    assert rig.robot.state().connected
+    assert (rig.robot.link_losses, rig.robot.reconnects, rig.rx.reconnect_calls) == (1, 1, 1)
+    assert caplog.text.count("RTDE link lost") == 1
+    assert "RTDE link back" in caplog.text
+
+
+def test_reconnect_waits_for_the_port_and_retries_a_failed_reconnect(
+    rig: Rig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(ur5e, "_RECONNECT_MIN_S", 0.002)
+    monkeypatch.setattr(ur5e, "_RECONNECT_MAX_S", 0.01)
+    rig.rx.wait_polled()
+    rig.robot.drain_poses()
+    rig.probe_failures_left = 2  # the controller is still booting
+    rig.rx.reconnect_raises = RuntimeError("Could not connect to robot")
+    rig.ctrl.connected, rig.ctrl.move_result = False, False  # its control link went down with it
+    rig.rx.drop()
+    _wait_until(lambda: rig.rx.reconnect_calls == 2)
+    assert rig.probes == 4  # ur_rtde's reconnect is only called once the port answers
+    assert not rig.robot.state().connected
+    rig.rx.deliver(7.0)
+    _wait_until(lambda: rig.robot.reconnects == 1)
+    assert rig.robot.link_losses == 1
+    assert [s.controller_time_s for s in rig.robot.drain_poses()] == [7.0]
+    # The control interface is not reconnected: commands keep failing, state() stays down.
+    assert not rig.robot.state().connected
+    with pytest.raises(RobotFault, match="connection to the controller lost"):
+        rig.robot.move_linear(START, 0.02, 0.3)
+
+
+def test_reconnect_backoff_doubles_to_a_second_and_restarts_after_each_loss() -> None:
+    r = Rig()
+    stop_event = RecordingEvent()
+    r.robot._stop_poller = stop_event
+    r.robot.connect()
+    try:
+        r.rx.wait_polled()
+        r.probe_failures_left = 8
+        r.rx.drop()
+        _wait_until(lambda: r.rx.reconnect_calls == 1)
+        r.rx.deliver(3.0)
+        _wait_until(lambda: r.robot.reconnects == 1)
+        # one wait before each attempt, the first one included
+        assert stop_event.backoffs_s == [0.05, 0.1, 0.2, 0.4, 0.8, 1.0, 1.0, 1.0, 1.0]
+        r.probe_failures_left = 2
+        r.rx.drop()
+        _wait_until(lambda: r.rx.reconnect_calls == 2)
+        r.rx.deliver(4.0)
+        _wait_until(lambda: r.robot.reconnects == 2)
+        assert stop_event.backoffs_s[9:] == [0.05, 0.1, 0.2]
+        assert (r.robot.link_losses, r.rx.reconnect_calls, r.probes) == (2, 2, 12)
+    finally:
+        r.robot.close()
+
+
+def test_a_half_open_reconnect_is_retried_and_never_disconnected(
+    rig: Rig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # ur_rtde's reconnect fails after its TCP connect and still reports the link connected: the
+    # poller must not believe it, and close() must not disconnect it (ur_rtde would abort).
+    monkeypatch.setattr(ur5e, "_UNRELEASABLE", [])
+    monkeypatch.setattr(ur5e, "_RECONNECT_MIN_S", 0.002)
+    rig.rx.wait_polled()
+    rig.rx.half_open_on_raise = True
+    rig.rx.reconnect_raises = RuntimeError("read: Connection reset by peer")
+    rig.rx.drop()
+    _wait_until(lambda: rig.rx.reconnect_calls == 2)  # retried although isConnected() said True
+    rig.rx.deliver(9.0)
+    _wait_until(lambda: rig.robot.reconnects == 1)
+    assert rig.robot.link_losses == 1
+    rig.robot.close()
+    assert rig.rx.disconnects == 1  # healed by the second reconnect: released as usual
+    assert ur5e._UNRELEASABLE == []
+
+    # The same, and then the controller stays away: close() keeps the half-open interface alive.
+    r = Rig()
+    r.robot.connect()
+    try:
+        r.rx.wait_polled()
+        r.rx.half_open_on_raise = r.rx.reconnect_raises_forever = True
+        r.rx.reconnect_raises = RuntimeError("read: Connection reset by peer")
+        r.rx.drop()
+        _wait_until(lambda: r.rx.reconnect_calls >= 2)
+    finally:
+        r.robot.close()
+    assert r.rx.disconnects == 0
+    assert [r.rx] == ur5e._UNRELEASABLE
+    assert not r.robot.state().connected
+
+
+def test_a_receive_interface_that_fails_to_disconnect_is_kept_alive(
+    rig: Rig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(ur5e, "_UNRELEASABLE", [])
+    rig.rx.disconnect_raises = RuntimeError("write: Broken pipe")
+    rig.robot.close()
+    assert rig.rx.disconnects == 1
+    assert [rig.rx] == ur5e._UNRELEASABLE
+
+
+def test_close_stops_a_poller_that_is_reconnecting(rig: Rig) -> None:
+    rig.rx.wait_polled()
+    rig.probe_failures_left = 10**9
+    rig.rx.drop()
+    _wait_until(lambda: rig.probes >= 2)  # now in a backoff wait
+    started = time.monotonic()
+    rig.robot.close()
+    assert time.monotonic() - started < 1.0
+    assert _poller_threads() == []
+
+
+def test_default_probe_connects_to_the_rtde_port_with_a_timeout() -> None:
+    host = "127.0.0.49"  # a loopback address of its own: the probe always goes to port 30004
+    listener = socket.socket()
+    try:
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind((host, ur5e.RTDE_PORT))
+    except OSError as exc:
+        listener.close()
+        pytest.skip(f"cannot bind {host}:{ur5e.RTDE_PORT}: {exc}")
+    with listener:
+        listener.listen(1)
+        ur5e._probe_rtde_port(host)
+    started = time.monotonic()
+    with pytest.raises(OSError):
+        ur5e._probe_rtde_port(host)  # closed: refused at once
+    assert time.monotonic() - started < 1.0
 
 
 # -- commands --------------------------------------------------------------------------------

@@ -8,13 +8,19 @@ moved onto the host clock, rather than the time Python happened to look at it.
 `ur_rtde` keeps only the latest RTDE package, with no history, so the poller samples it at twice
 the output rate and drops repeated controller timestamps: sampling at the output rate itself would
 alias against the controller's cycle and lose packages whenever the thread is late.
+
+When the controller drops the link (a reboot, a network hiccup) the poller reconnects the receive
+interface by itself, with a backoff, and re-estimates the clock offset, since a rebooted
+controller's clock restarts. The control interface is not reconnected: see `UR5eRobot`.
 """
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import math
 import numbers
+import socket
 import threading
 import time
 from collections import deque
@@ -60,6 +66,24 @@ _SEQLOCK_RETRIES = 3              # re-reads when a package landed between times
 _ASYNC_START_GRACE_S = 1.0        # see motion_done()
 _JOIN_TIMEOUT_S = 2.0
 
+RTDE_PORT = 30004                 # fixed on every UR controller; ur_rtde offers no other
+_PROBE_TIMEOUT_S = 0.2            # TCP probe of the RTDE port before each reconnect attempt
+_RECONNECT_MIN_S = 0.05           # reconnect backoff: doubles from this after each failed attempt,
+_RECONNECT_MAX_S = 1.0            # up to this
+
+# ur_rtde receive interfaces whose destructor would abort the process (see UR5eRobot._release_receive).
+_UNRELEASABLE: list[Any] = []
+
+
+def _keep_forever(obj: Any) -> None:
+    """Never let `obj` be destroyed, not even while the interpreter shuts down.
+
+    A reference in a module global is not enough: finalisation clears module globals, and the
+    destructor would then run (and abort) at exit. A reference nobody owns is never given back.
+    """
+    _UNRELEASABLE.append(obj)
+    ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
+
 
 # ---------------------------------------------------------------------------------------------
 # The subset of ur_rtde this driver uses, typed so that test fakes are checked against it.
@@ -98,11 +122,14 @@ class RtdeReceive(Protocol):
 
     def isConnected(self) -> bool: ...
 
+    def reconnect(self) -> bool: ...
+
     def disconnect(self) -> None: ...
 
 
 ControlFactory = Callable[[str], RtdeControl]
 ReceiveFactory = Callable[[str, float], RtdeReceive]
+PortProbe = Callable[[str], None]  # raises OSError unless the controller's RTDE port accepts a connection
 
 
 # ---------------------------------------------------------------------------------------------
@@ -188,6 +215,17 @@ def _default_control_factory(host: str) -> RtdeControl:
     return control
 
 
+def _probe_rtde_port(host: str) -> None:
+    """Open and close a TCP connection to the RTDE port; OSError if nothing answers within 0.2 s.
+
+    ur_rtde's reconnect() holds the GIL and its TCP connect has no timeout: called on an
+    unreachable controller it would freeze the whole process, Ctrl-C included. This probe runs in
+    Python, with a timeout and the GIL released, so reconnect() is only called on a port that answers.
+    """
+    with socket.create_connection((host, RTDE_PORT), timeout=_PROBE_TIMEOUT_S):
+        pass
+
+
 def _default_receive_factory(host: str, frequency_hz: float) -> RtdeReceive:
     from rtde_receive import RTDEReceiveInterface
 
@@ -207,6 +245,25 @@ class UR5eRobot:
     serialised here, because `stop()` must be able to cut in from the safety thread; ur_rtde can
     only interrupt a motion that was started with `asynchronous=True`, so the orchestrator should
     command moves asynchronously and poll `motion_done()` whenever a stop may be needed.
+
+    Link loss: when the receive interface reports the link down, the poller counts it
+    (`link_losses`), then probes the RTDE port and calls ur_rtde's `reconnect()` with a backoff
+    doubling from 0.05 s to 1 s until the controller answers; once the first package is in it
+    re-estimates the clock offset and the stream resumes (`reconnects`). While it is down
+    `state().connected` is False, so a sweep in progress is aborted by the robot-health check
+    (the intended outcome: no pose ground truth, no sweep).
+
+    Two ur_rtde hazards shape this. Its reconnect() holds the GIL and connects without a timeout,
+    hence the Python probe first; the probe cannot help if the port accepts but the controller
+    never answers the handshake (ur_rtde's reads have no timeout either): the process would hang
+    there. And a reconnect() that fails half-way leaves the interface claiming to be connected
+    over a dead socket, whose disconnect (also run by its destructor) aborts the process: the
+    poller keeps reconnecting regardless, and `close()` keeps such an interface alive for good.
+
+    The control interface is deliberately not reconnected: ur_rtde's own reconnect for it
+    re-uploads the control script over and over. After a link loss every command keeps failing
+    with `RobotFault` ("connection to the controller lost") and `state().connected` stays False;
+    to recover control, call `close()` and then `connect()`.
     """
 
     def __init__(
@@ -220,6 +277,7 @@ class UR5eRobot:
         *,
         max_speed_m_s: float = UR5E_MAX_TCP_SPEED_M_S,
         max_accel_m_s2: float = UR5E_MAX_TCP_ACCEL_M_S2,
+        port_probe: PortProbe | None = None,
     ) -> None:
         if not host:
             raise ValueError("host: must name the controller (IP address or hostname)")
@@ -234,6 +292,7 @@ class UR5eRobot:
         self._frequency_hz = float(frequency_hz)
         self._control_factory: ControlFactory = control_factory or _default_control_factory
         self._receive_factory: ReceiveFactory = receive_factory or _default_receive_factory
+        self._port_probe: PortProbe = port_probe or _probe_rtde_port
         self.max_speed_m_s = float(max_speed_m_s)
         self.max_accel_m_s2 = float(max_accel_m_s2)
 
@@ -246,6 +305,10 @@ class UR5eRobot:
         self._poller: threading.Thread | None = None
         self._missed = 0
         self._overflowed = 0
+        self._link_up = False      # the pose stream is live: connected, and the offset is current
+        self._link_losses = 0
+        self._reconnects = 0
+        self._receive_unsafe = False  # see _try_reconnect
         # motion_done() bookkeeping for the last asynchronous command
         self._async_pending = False
         self._async_progress_before = 0
@@ -268,7 +331,7 @@ class UR5eRobot:
         try:
             control = self._control_factory(self.host)
         except Exception as exc:
-            _quietly(receive.disconnect, f"UR5e at {self.host}: disconnect receive")
+            self._release_receive(receive)
             raise DeviceError(
                 f"UR5e at {self.host}: cannot open the RTDE control interface "
                 f"(is the pendant in Remote Control mode?): {exc}"
@@ -277,10 +340,11 @@ class UR5eRobot:
             offset_ns = self._estimate_offset_ns(receive)
         except Exception:
             _quietly(control.disconnect, f"UR5e at {self.host}: disconnect control")
-            _quietly(receive.disconnect, f"UR5e at {self.host}: disconnect receive")
+            self._release_receive(receive)
             raise
         self._receive, self._control, self._offset_ns = receive, control, offset_ns
         self._async_pending = False
+        self._link_up = True
         self._stop_poller.clear()
         self._poller = threading.Thread(target=self._poll, name=f"ur5e-poses-{self.host}", daemon=True)
         self._poller.start()
@@ -300,15 +364,46 @@ class UR5eRobot:
             _quietly(self._control.disconnect, f"UR5e at {self.host}: disconnect control")
             self._control = None
         if self._receive is not None:
-            _quietly(self._receive.disconnect, f"UR5e at {self.host}: disconnect receive")
+            self._release_receive(self._receive)
             self._receive = None
+        self._link_up = False
+
+    def _release_receive(self, receive: RtdeReceive) -> None:
+        """Disconnect; a receive interface that cannot be disconnected is kept, never destroyed.
+
+        ur_rtde's destructor disconnects again, and a disconnect that raises there (a link left
+        half-open by a failed reconnect) aborts the whole process with std::terminate.
+        """
+        if self._receive_unsafe:
+            log.error("UR5e at %s: the RTDE receive interface was left half-connected by a failed "
+                      "reconnect; not disconnecting it (ur_rtde would abort the process)", self.host)
+            _keep_forever(receive)
+            self._receive_unsafe = False
+            return
+        try:
+            receive.disconnect()
+        except Exception as exc:
+            log.error("UR5e at %s: disconnecting the RTDE receive interface failed (%s); keeping it "
+                      "alive so that ur_rtde's destructor cannot abort the process", self.host, exc)
+            _keep_forever(receive)
 
     # -- clock and pose stream ---------------------------------------------------------------
 
     @property
     def clock_offset_ns(self) -> int:
-        """Host minus controller time, estimated at connect: the controller's clock is not synchronised."""
+        """Host minus controller time, estimated at connect and again after each reconnect:
+        the controller's clock is not synchronised."""
         return self._offset_ns
+
+    @property
+    def link_losses(self) -> int:
+        """Times the receive interface reported the link to the controller down."""
+        return self._link_losses
+
+    @property
+    def reconnects(self) -> int:
+        """Times the pose stream came back after a link loss (reconnected, offset re-estimated)."""
+        return self._reconnects
 
     @property
     def samples_missed(self) -> int:
@@ -351,6 +446,37 @@ class UR5eRobot:
                 return before_s, list(pose)
         return None
 
+    def _try_reconnect(self, receive: RtdeReceive) -> bool:
+        """One reconnect attempt: probe the port from Python first, then let ur_rtde reconnect."""
+        try:
+            self._port_probe(self.host)
+        except Exception as exc:  # OSError from the default probe; nothing may end the poller
+            log.debug("UR5e at %s: RTDE port %d not answering: %s", self.host, RTDE_PORT, exc)
+            return False
+        try:
+            ok = bool(receive.reconnect())
+        except Exception as exc:  # ur_rtde raises RuntimeError("Could not connect ...", "read: ...")
+            # A reconnect that fails after its TCP connect (the controller closed the link during the
+            # handshake, as one that is shutting down does) leaves ur_rtde believing it is connected,
+            # over a dead socket; its disconnect() then raises, and its destructor aborts the process.
+            # Only a later successful reconnect() repairs that.
+            self._receive_unsafe = bool(_ask(receive.isConnected, False))
+            log.debug("UR5e at %s: RTDE reconnect failed: %s", self.host, exc)
+            return False
+        self._receive_unsafe = False
+        return ok
+
+    def _resync(self, receive: RtdeReceive) -> bool:
+        """Re-estimate the clock offset on a reconnected link; False until its first package is in."""
+        try:
+            if not receive.getTimestamp() > 0.0:
+                return False
+            self._offset_ns = self._estimate_offset_ns(receive)
+        except Exception as exc:
+            log.debug("UR5e at %s: clock offset after reconnect not yet available: %s", self.host, exc)
+            return False
+        return True
+
     def _poll(self) -> None:
         receive = self._receive
         assert receive is not None
@@ -358,9 +484,24 @@ class UR5eRobot:
         expected_dt_s = 1.0 / self._frequency_hz
         last_s = -math.inf
         failing = False
+        # Link states: up (sampling), down (reconnecting; ur_rtde's isConnected() is not trusted,
+        # see _try_reconnect) and resync (reconnected; the offset must be renewed before sampling).
+        down = resync = False
+        backoff_s = _RECONNECT_MIN_S
         while not self._stop_poller.is_set():
+            if down:
+                # Wait first: a controller that is shutting down closes its connections a moment
+                # before its port, and a reconnect caught in between fails half-way.
+                if self._stop_poller.wait(backoff_s):
+                    break
+                if self._try_reconnect(receive):
+                    down, resync = False, True
+                else:
+                    backoff_s = min(2.0 * backoff_s, _RECONNECT_MAX_S)
+                continue
             try:
-                read = self._read_consistent(receive)
+                connected = receive.isConnected()
+                read = None if resync or not connected else self._read_consistent(receive)
             except Exception as exc:
                 if not failing:
                     log.warning("UR5e at %s: reading the pose stream failed: %s", self.host, exc)
@@ -370,9 +511,29 @@ class UR5eRobot:
             if failing:
                 log.info("UR5e at %s: pose stream readable again", self.host)
                 failing = False
+            if not connected:
+                if self._link_up:
+                    self._link_up = False
+                    self._link_losses += 1
+                    log.warning("UR5e at %s: RTDE link lost; reconnecting the pose stream "
+                                "(control stays down until close() and connect())", self.host)
+                down, resync = True, False
+                continue
+            if resync:
+                if not self._resync(receive):
+                    self._stop_poller.wait(poll_s)
+                    continue
+                # A rebooted controller's clock restarts: its stamps are not comparable to the old ones.
+                resync, last_s, backoff_s = False, -math.inf, _RECONNECT_MIN_S
+                self._reconnects += 1
+                self._link_up = True
+                log.info("UR5e at %s: RTDE link back, controller-to-host offset %d ns",
+                         self.host, self._offset_ns)
+                continue
             if read is not None:
                 controller_s, pose = read
-                if controller_s > last_s and len(pose) == 6 and math.isfinite(controller_s):
+                # A zero stamp is an empty package: ur_rtde's state right after a (re)connect.
+                if controller_s > last_s and controller_s > 0.0 and len(pose) == 6 and math.isfinite(controller_s):
                     if math.isfinite(last_s):
                         gap = round((controller_s - last_s) / expected_dt_s) - 1
                         self._missed += max(gap, 0)
@@ -487,7 +648,10 @@ class UR5eRobot:
         if control is None or receive is None:
             return RobotState(connected=False, program_running=False, protective_stop=False,
                               emergency_stop=False, moving=False)
-        connected = bool(_ask(receive.isConnected, False)) and bool(_ask(control.isConnected, False))
+        # The poller's view comes first: between a reconnect and the new clock offset the link is up
+        # but the stream is not yet usable.
+        connected = (self._link_up and bool(_ask(receive.isConnected, False))
+                     and bool(_ask(control.isConnected, False)))
         return RobotState(
             connected=connected,
             program_running=bool(_ask(control.isProgramRunning, False)),
