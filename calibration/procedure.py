@@ -41,7 +41,7 @@ from calibration.spatial import (
 )
 from calibration.temporal import LagEstimate, LagEstimationError, estimate_lag
 from drivers.geometry import RigidTransform, rotation_from_euler_xyz_deg, rotation_vector_from_rotation
-from drivers.interfaces import ChannelFrame, DeviceError, PathWaypoint, PoseSample, TcpPose
+from drivers.interfaces import ChannelFrame, PathWaypoint, PoseSample, TcpPose
 from hil.acquisition import Acquisition, FrameRecord, RunAborted, RunContext, RunStats
 from hil.config import Protocol, Rig
 from hil.plan import PreflightError, plan_sweep, preflight
@@ -189,20 +189,7 @@ class CalibrationProcedure:
     def run(self) -> str | None:
         """Calibrate; returns None on success (`self.result` is set), or the one-line cause of an abort."""
         preflight_calibration(self.protocol, self.rig, self.spec)
-        acq = self.acq
-        t_start_ns = acq.clock.now_ns()
-        acq.write_header(self.context, self.nominal)
-        cause: str | None = None
-        try:
-            acq.connect()
-            self._calibrate()
-        except KeyboardInterrupt:
-            cause = "interrupted by the operator (Ctrl-C)"
-        except (DeviceError, RunAborted, ValueError) as exc:
-            cause = f"{type(exc).__name__}: {exc}"
-        finally:
-            acq.finish(t_start_ns, cause, "calibration complete")
-        return cause
+        return self.acq.run(self._calibrate, self.context, self.nominal, "calibration complete")
 
     def _calibrate(self) -> None:
         acq, p = self.acq, self.protocol

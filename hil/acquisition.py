@@ -17,7 +17,16 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from drivers.geometry import RigidTransform
-from drivers.interfaces import ChannelFrame, DeviceTimeout, LaserFault, LaserPulse, LaserState, PoseSample, TcpPose
+from drivers.interfaces import (
+    ChannelFrame,
+    DeviceError,
+    DeviceTimeout,
+    LaserFault,
+    LaserPulse,
+    LaserState,
+    PoseSample,
+    TcpPose,
+)
 from hil.config import Rig, WatchdogSpec
 from hil.plan import check_approach
 from hil.recording import messages as msg
@@ -215,6 +224,30 @@ class Acquisition:
         while self.clock.now_ns() < t_end:
             records.append(self.acquire_one())
         return records
+
+    # -- a whole procedure ------------------------------------------------------------------------
+    def run(self, body: Callable[[], None], context: RunContext, probe_in_base: RigidTransform,
+            done_text: str) -> str | None:
+        """Header, connect, `body`, then the one stop sequence whatever happened.
+
+        Returns None when `body` finished, else the one-line cause (device fault, watchdog,
+        operator interrupt); the recording has the cause on /events either way.
+        """
+        t_start_ns = self.clock.now_ns()
+        self.write_header(context, probe_in_base)
+        cause: str | None = None
+        try:
+            self.connect()
+            body()
+        except KeyboardInterrupt:
+            cause = "interrupted by the operator (Ctrl-C)"
+        except OperatorInterrupt as exc:
+            cause = f"interrupted by the operator ({exc})"
+        except (DeviceError, RunAborted, ValueError) as exc:
+            cause = f"{type(exc).__name__}: {exc}"
+        finally:
+            self.finish(t_start_ns, cause, done_text)
+        return cause
 
     # -- the safe end ----------------------------------------------------------------------------
     def finish(self, t_start_ns: int, cause: str | None, done_text: str) -> None:

@@ -118,7 +118,11 @@ def execute_calibration(prep: PreparedCalibration, console: Console | None = Non
         finally:
             devices.close()      # already released by the procedure's safe stop; this covers an early raise
             recorder.close()
+    from hil.rerun_log import write_rrd_beside  # the calibration's own run, viewable like any other
+
+    rerun = write_rrd_beside(prep.recording_path)
     if data is not None:
+        data["rerun_recording"] = rerun.get("rerun_recording")
         req.out_file.write_text(json.dumps(data, indent=2) + "\n")
     return CalibrationOutcome(req.out_file, prep.recording_path, cause, data, procedure.stats,
                               time.perf_counter() - wall0)

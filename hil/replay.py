@@ -10,7 +10,6 @@ with the same detector and thresholds it reproduces the original `/tracking/tip`
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -20,6 +19,7 @@ from typing import Any
 import yaml
 
 from drivers.interfaces import ChannelFrame, DeviceTimeout, ScannerError, ScannerStats
+from hil.checksums import sha256_file
 from hil.config import ConfigError, Protocol
 
 TRACKING_TOPICS = ("/detection/detections", "/tracking/tip")
@@ -196,7 +196,7 @@ def replay_run(source: Path, out_dir: Path, detector: str | None = None,
             if name != "hil.run":
                 recorder.add_metadata(name, data)
         recorder.add_metadata("hil.replay", {
-            "source": str(source.resolve()), "source_sha256": _sha256(source),
+            "source": str(source.resolve()), "source_sha256": sha256_file(source),
             "source_detector": metadata.get("hil.run", {}).get("detector", ""),
             "tracking": json.dumps(tracking.model_dump()),
         })
@@ -233,7 +233,7 @@ def replay_run(source: Path, out_dir: Path, detector: str | None = None,
         recorder.close()
     report = score_recording(mcap_path)
     report.update({"outcome": "complete", "cause": None, "protocol": protocol.name, "replay_of": str(source),
-                   "recording": str(mcap_path), "recording_sha256": _sha256(mcap_path),
+                   "recording": str(mcap_path), "recording_sha256": sha256_file(mcap_path),
                    "tracking": tracking.model_dump()})
     report.update(write_rrd_beside(mcap_path))
     write_report(out_dir / "report.json", report)
@@ -249,11 +249,3 @@ def _count_frames(path: Path) -> int:
         return 0
     ids = [c.id for c in summary.channels.values() if c.topic == "/scanner/channel_data"]
     return sum(summary.statistics.channel_message_counts.get(i, 0) for i in ids)
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()

@@ -5,8 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from drivers.geometry import RigidTransform
-from drivers.interfaces import DeviceError
-from hil.acquisition import Acquisition, OperatorInterrupt, RunAborted, RunContext, RunStats
+from hil.acquisition import Acquisition, RunAborted, RunContext, RunStats
 from hil.config import Protocol, Rig
 from hil.plan import SweepPlan, plan_sweep, preflight
 from hil.recording.writer import Recorder
@@ -40,22 +39,7 @@ class Runner:
     def run(self) -> str | None:
         """Run the protocol; returns None on success, or the one-line cause of an abort."""
         preflight(self.protocol, self.rig, self.plan)  # refuses before anything connects
-        acq = self.acq
-        t_start_ns = acq.clock.now_ns()
-        acq.write_header(self.context, self.probe_in_base)
-        cause: str | None = None
-        try:
-            acq.connect()
-            self._sweep()
-        except KeyboardInterrupt:
-            cause = "interrupted by the operator (Ctrl-C)"
-        except OperatorInterrupt as exc:
-            cause = f"interrupted by the operator ({exc})"
-        except (DeviceError, RunAborted, ValueError) as exc:
-            cause = f"{type(exc).__name__}: {exc}"
-        finally:
-            acq.finish(t_start_ns, cause, "protocol complete")
-        return cause
+        return self.acq.run(self._sweep, self.context, self.probe_in_base, "protocol complete")
 
     def _sweep(self) -> None:
         acq, p = self.acq, self.protocol

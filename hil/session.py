@@ -8,7 +8,6 @@ the planned path, the output folder), so bad input exits 2 before anything conne
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -20,6 +19,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from hil import __version__
 from hil.calibration_file import ProbeCalibration, load_calibration, nominal_calibration
+from hil.checksums import sha256_file
 from hil.config import ConfigError, Protocol, Rig
 from hil.plan import PreflightError, plan_sweep, preflight
 from hil.recording.writer import Recorder
@@ -41,6 +41,7 @@ class RunRequest:
     out_dir: Path
     seed: int | None
     realtime: bool
+    viewer: str | None = None    # stream live to a Rerun viewer: "spawn", or a viewer's gRPC URL
 
 
 @dataclass
@@ -104,15 +105,24 @@ def execute_run(prep: PreparedRun, console: Console | None = None) -> RunResult:
             from hil.recording.previews import preview_listener
 
             runner.acq.listeners.append(preview_listener(recorder, runner.acq.clock.now_ns))
+        live = None
+        if req.viewer:  # -- live stream to a Rerun viewer (hil/rerun_log.py) --
+            from hil.rerun_log import live_listener
+
+            live = live_listener(prep.calibration.probe_in_base, spawn=req.viewer == "spawn",
+                                 url=None if req.viewer == "spawn" else req.viewer)
+            runner.acq.listeners.append(live)
         try:
             cause = runner.run()
         finally:
             recorder.close()
+            if live is not None:
+                live.close()
     report = score_recording(mcap_path)
     report.update({
         "outcome": "aborted" if cause else "complete", "cause": cause, "protocol": req.protocol.name,
         "rig": req.rig.name, "seed": prep.seed, "calibration": prep.calibration.source,
-        "recording": str(mcap_path), "recording_sha256": _sha256(mcap_path),
+        "recording": str(mcap_path), "recording_sha256": sha256_file(mcap_path),
         "dropped_frames": runner.stats.dropped_frames, "frames_without_pulse": runner.stats.frames_without_pulse,
         "detect_ms_median": _median_ms(runner.stats.detect_s),
     })
@@ -149,11 +159,3 @@ def _median_ms(values: list[float]) -> float | None:
         return None
     s = sorted(values)
     return round(1000.0 * s[len(s) // 2], 3)
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
