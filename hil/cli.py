@@ -47,13 +47,16 @@ def run(
     seed: Annotated[int | None, typer.Option(help="simulation seed (overrides the rig's sim.seed)")] = None,
     realtime: Annotated[bool, typer.Option("--realtime", help="pace the simulation to the wall clock")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", help="no progress bar")] = False,
+    viewer: Annotated[bool, typer.Option("--viewer", help="stream live to a Rerun viewer it starts")] = False,
+    viewer_url: Annotated[str | None, typer.Option(help="stream live to a running viewer at this gRPC URL")] = None,
 ) -> None:
-    """Run a protocol on a rig; writes OUT/recording.mcap and OUT/report.json."""
+    """Run a protocol on a rig; writes OUT/recording.mcap, OUT/recording.rrd and OUT/report.json."""
     from hil.session import RunRequest, execute_run, prepare_run
 
     protocol, rig, rig_file = _load_inputs(protocol_path, rig_path)
     out_dir = out or Path("runs") / f"{protocol.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    request = RunRequest(protocol_path, protocol, rig_file, rig, calibration, out_dir, seed, realtime)
+    request = RunRequest(protocol_path, protocol, rig_file, rig, calibration, out_dir, seed, realtime,
+                         viewer=viewer_url or ("spawn" if viewer else None))
     try:
         prepared = prepare_run(request)
     except ConfigError as exc:
@@ -247,12 +250,13 @@ def train(
     max_frames: Annotated[int | None, typer.Option(help="use only the first N frames")] = None,
     threads: Annotated[int, typer.Option(help="torch CPU threads")] = 2,
     checkpoint_every: Annotated[int, typer.Option(help="also write OUT.partial.pt every N steps")] = 0,
+    calibrate_frames: Annotated[int, typer.Option(help="held-out frames for the score calibration (0: none)")] = 2000,
 ) -> None:
     """Train the learned detector (CUDA when available; DDP when launched by torchrun)."""
     from hil.tracking.learned.commands import train_command
 
     train_command(data, out, seed, epochs, batch_size, lr, max_frames, threads, checkpoint_every, console,
-                  _bad_input)
+                  _bad_input, calibrate_frames)
 
 
 @app.command()
@@ -274,7 +278,7 @@ def evaluate(
     frames: Annotated[int, typer.Option(help="frames to render when no --data is given")] = 1000,
     seed: Annotated[int, typer.Option(help="seed of the rendered test set")] = 12345,
     detectors: Annotated[str, typer.Option(help="comma-separated detector names")] = (
-        "amplitude_aware,point_source,das,proximal"),
+        "amplitude_aware,point_source,point_source_proximal,das,proximal"),
     json_out: Annotated[Path | None, typer.Option("--json", help="write the figures as JSON")] = None,
 ) -> None:
     """Score detectors on a simulated test set: recall, artifact-as-tip rate, errors by aperture and SNR."""
@@ -327,8 +331,11 @@ def view(
     if rerun_cli is None:
         raise _bad_input("the `rerun` command (rerun-sdk) is not installed")
     if web:
-        cmd = [rerun_cli, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(port), str(rrd)]
-        console.print(f"serving {rrd} — open [bold]http://127.0.0.1:{port}[/] (Ctrl-C to stop)")
+        grpc_port = port + 1
+        cmd = [rerun_cli, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(port), "--port",
+               str(grpc_port), str(rrd)]
+        url = f"http://127.0.0.1:{port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy"
+        console.print(f"serving {rrd}\nopen [bold]{url}[/] (Ctrl-C to stop)", soft_wrap=True)
     else:
         cmd = [rerun_cli, str(rrd)]
     try:
@@ -385,6 +392,7 @@ def replay(
     validity = {k: v for k, v in (("min_score", min_score), ("window_frames", window_frames),
                                   ("max_motion_mm", max_motion_mm)) if v is not None}
     out_dir = out or source.parent.with_name(f"{source.parent.name}-replay-{detector or 'same'}")
+    t0 = time.perf_counter()
     with Progress(TextColumn("[bold]replaying"), BarColumn(), TextColumn("{task.completed}/{task.total} frames"),
                   TimeElapsedColumn(), console=console, transient=True) as bar:
         task = bar.add_task("replay", total=None)
@@ -393,7 +401,7 @@ def replay(
                                 progress=lambda done, total: bar.update(task, completed=done, total=total or None))
         except ConfigError as exc:
             raise _bad_input(str(exc)) from None
-    _print_summary(result, out_dir, None, 0.0)
+    _print_summary(result, out_dir, None, time.perf_counter() - t0)
 
 
 # -- end of inspecting runs --

@@ -14,8 +14,39 @@ def _das() -> Detector:
     return DelayAndSumDetector()
 
 
+def _learned(variant: str) -> Callable[[], Detector]:
+    def make() -> Detector:
+        from hil.tracking.learned.detector import LearnedDetector, default_weights
+
+        try:
+            return LearnedDetector(default_weights(variant))
+        except ValueError as exc:
+            raise ConfigError(f"tracking.detector: {variant}: {exc}") from None
+
+    return make
+
+
+def _proximal() -> Detector:
+    """The earlier "most proximal waveform" rule on delay-and-sum peaks."""
+    from hil.tracking.das import DelayAndSumDetector
+    from hil.tracking.learned.detector import ProximalRule
+
+    return ProximalRule(DelayAndSumDetector(), "proximal")
+
+
+def _point_source_proximal() -> Detector:
+    """The study's comparison model: the point-source network with the most-proximal rule."""
+    from hil.tracking.learned.detector import ProximalRule
+
+    return ProximalRule(_learned("point_source")(), "point_source_proximal")
+
+
 DETECTORS: dict[str, Callable[[], Detector]] = {
     "das": _das,
+    "amplitude_aware": _learned("amplitude_aware"),
+    "point_source": _learned("point_source"),
+    "proximal": _proximal,
+    "point_source_proximal": _point_source_proximal,
 }
 
 

@@ -1,0 +1,103 @@
+"""The work behind `hil dataset`, `hil train`, `hil detect` and `hil evaluate` (the CLI stays thin)."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+BadInput = Callable[[str], typer.Exit]
+
+
+def _progress(console: Console) -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(), console=console,
+                    transient=False)
+
+
+def dataset_command(out: Path, frames: int, seed: int, variant: str, shard_frames: int, console: Console,
+                    bad_input: BadInput) -> None:
+    from hil.tracking.learned.dataset import VARIANTS, write_dataset
+
+    if variant not in VARIANTS:
+        raise bad_input(f"--variant: {variant!r} is not one of {', '.join(VARIANTS)}")
+    if frames < 1 or shard_frames < 1:
+        raise bad_input("--frames and --shard-frames must be positive")
+    if out.exists() and not out.is_dir():
+        raise bad_input(f"--out {out}: exists and is not a folder")
+    t = time.perf_counter()
+    with _progress(console) as bar:
+        task = bar.add_task(f"rendering {variant}", total=frames, info="")
+        manifest = write_dataset(out, frames, seed, variant, shard_frames,
+                                 progress=lambda done: bar.update(task, completed=done))
+    wall = time.perf_counter() - t
+    console.print(f"{frames} frames ({len(manifest['shards'])} shards) in {out} in {wall:.1f} s "  # type: ignore[arg-type]
+                  f"({frames / wall:.0f} frames/s)")
+
+
+def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: int, lr: float,
+                  max_frames: int | None, threads: int, checkpoint_every: int, console: Console,
+                  bad_input: BadInput, calibrate_frames: int = 0) -> None:
+    from hil.tracking.learned.dataset import load_manifest
+    from hil.tracking.learned.train import TrainConfig, calibrate_scores, train
+
+    try:
+        load_manifest(data)
+    except ValueError as exc:
+        raise bad_input(f"--data: {exc}") from None
+    if epochs <= 0 or batch_size < 1 or lr <= 0:
+        raise bad_input("--epochs, --batch-size and --lr must be positive")
+    tc = TrainConfig(data, out, seed, epochs, batch_size, lr, max_frames=max_frames, threads=threads,
+                     checkpoint_every=checkpoint_every)
+    with _progress(console) as bar:
+        task = bar.add_task("training", total=None, info="")
+
+        plain = not console.is_terminal
+
+        def report(step: int, steps: int, loss: float) -> None:
+            bar.update(task, completed=step, total=steps, info=f"loss {loss:.4f}")
+            if plain and (step % 50 == 0 or step == steps):
+                print(f"step {step}/{steps} loss {loss:.4f}", flush=True)
+
+        try:
+            result = train(tc, progress=report)
+        except ValueError as exc:
+            raise bad_input(str(exc)) from None
+    if result is not None:
+        first = sum(result.losses[:20]) / max(1, len(result.losses[:20]))
+        last = sum(result.losses[-20:]) / max(1, len(result.losses[-20:]))
+        console.print(f"{result.steps} steps on {result.device} in {result.wall_s:.1f} s; loss {first:.3f} -> "
+                      f"{last:.3f}; wrote {result.out} (sha256 {result.sha256})")
+        if calibrate_frames > 0:
+            cal = calibrate_scores(result.out, calibrate_frames)
+            console.print(f"score calibration on {calibrate_frames} held-out frames: {cal['detections']} "
+                          f"detections, {100 * cal['precision']:.1f} % right; sha256 now {cal['sha256']}")
+
+
+def detect_command(frames: Path, out: Path, detector: str, console: Console, bad_input: BadInput) -> None:
+    from hil.tracking.learned.frames_io import detect_file
+
+    try:
+        n = detect_file(frames, out, detector)
+    except ValueError as exc:
+        raise bad_input(str(exc)) from None
+    console.print(f"{n} frames -> {out}")
+
+
+def evaluate_command(data: Path | None, frames: int, seed: int, detectors: str, json_out: Path | None,
+                     console: Console, bad_input: BadInput) -> None:
+    from hil.tracking.learned.evaluate import evaluate, print_table
+
+    names = [d.strip() for d in detectors.split(",") if d.strip()]
+    try:
+        figures = evaluate(names, data=data, n_frames=frames, seed=seed, console=console)
+    except ValueError as exc:
+        raise bad_input(str(exc)) from None
+    print_table(figures, console)
+    if json_out:
+        json_out.write_text(json.dumps(figures, indent=2) + "\n")

@@ -1,0 +1,158 @@
+"""`LearnedDetector`: the trained network as a `Detector`; and the "most proximal waveform" rule.
+
+Weights are checked against the `.sha256` beside them before they are loaded (a mismatch is an
+error, not a warning), and loaded with `weights_only=True`. Inference runs under
+`torch.inference_mode` on the CPU with a fixed thread count: 2 by default, or the environment's
+`HIL_TORCH_THREADS` (on a machine whose cores are oversubscribed, 1 is several times faster than
+2: oneDNN's threads wait on each other).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import statistics
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from drivers.interfaces import ChannelFrame
+from hil.tracking.amplitude import signal_amplitude
+from hil.tracking.detection import Detection, DetectionLabel, Detector
+from hil.tracking.learned.model import ModelConfig, PANet, decode, prepare_samples
+
+__all__ = ["MODELS_DIR", "LearnedDetector", "ProximalRule", "bench_inference", "default_weights"]
+
+MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
+WEIGHTS_FORMAT = "hil-learned-v1"
+_LABELS: tuple[DetectionLabel, DetectionLabel] = ("source", "artifact")
+
+
+def default_weights(variant: str) -> Path:
+    return MODELS_DIR / f"{variant}.pt"
+
+
+class LearnedDetector:
+    """The CenterNet-style network (`model.PANet`) behind the `Detector` interface."""
+
+    def __init__(self, weights_path: Path | str, threads: int | None = None, threshold: float = 0.2,
+                 max_detections: int = 6, name: str | None = None) -> None:
+        path = Path(weights_path)
+        if not path.is_file():
+            raise ValueError(f"{path}: weights file not found")
+        blob = path.read_bytes()
+        self.checksum = hashlib.sha256(blob).hexdigest()
+        sidecar = path.with_name(path.name + ".sha256")
+        if sidecar.is_file():
+            expected = sidecar.read_text().split()[0].lower() if sidecar.read_text().split() else ""
+            if expected != self.checksum:
+                raise ValueError(f"{path}: sha256 {self.checksum} does not match {sidecar} ({expected})")
+        try:
+            payload = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
+        except Exception as exc:  # torch raises several types for a bad file
+            raise ValueError(f"{path}: not a weights file ({exc})") from None
+        if not isinstance(payload, dict) or payload.get("format") != WEIGHTS_FORMAT:
+            raise ValueError(f"{path}: format is not {WEIGHTS_FORMAT!r}")
+        self.config = ModelConfig.from_dict(payload["config"])
+        cal = payload.get("score_calibration")
+        self.calibration: tuple[list[float], list[float]] | None = (
+            (list(cal["raw"]), list(cal["calibrated"])) if isinstance(cal, dict) else None)
+        self.training = payload.get("training", {})
+        self.name = name or str(payload.get("variant", self.config.variant))
+        self.weights_path = path
+        self.threshold = threshold
+        self.max_detections = max_detections
+        torch.set_num_threads(threads if threads is not None else int(os.environ.get("HIL_TORCH_THREADS", "2")))
+        model = PANet(self.config)
+        model.load_state_dict(payload["state_dict"])
+        self.model = model.eval().to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        self._lock = threading.Lock()
+
+    def raw(self, frame: ChannelFrame) -> torch.Tensor:
+        """The network's output (4, rows, lateral) for one frame."""
+        x = prepare_samples(frame.samples, frame.fs_hz, frame.t0_s, self.config)
+        with self._lock, torch.inference_mode():
+            out: torch.Tensor = self.model(torch.from_numpy(x)[None, None])[0]
+        return out
+
+    def detect(self, frame: ChannelFrame) -> list[Detection]:
+        out = self.raw(frame)
+        found = decode(out, frame.sound_speed_m_s, self.config, self.threshold, self.max_detections)
+        return [
+            Detection(_LABELS[d.cls], d.lateral_m, d.axial_m, self.score(d.score),
+                      signal_amplitude(frame, d.lateral_m, d.axial_m))
+            for d in found
+        ]
+
+    def score(self, raw: float) -> float:
+        """The raw heat evidence mapped through the file's score calibration (when it has one), 0..1."""
+        if self.calibration is not None:
+            raw = float(np.interp(raw, *self.calibration))
+        return min(max(raw, 0.0), 1.0)
+
+
+class ProximalRule:
+    """The earlier rule: the most proximal (shallowest) waveform above a score is the source.
+
+    Wraps any detector: every detection of the inner detector scoring at least `min_score` is a
+    candidate waveform, whatever its class; the shallowest becomes the only `source`, the others
+    are reported as `artifact`s (the rule's assumption: reflections appear distal to the source).
+    """
+
+    def __init__(self, inner: Detector, name: str, min_score: float = 0.3) -> None:
+        self.inner = inner
+        self.name = name
+        self.min_score = min_score
+
+    def detect(self, frame: ChannelFrame) -> list[Detection]:
+        found = [d for d in self.inner.detect(frame) if d.score >= self.min_score]
+        if not found:
+            return []
+        first = min(range(len(found)), key=lambda k: found[k].axial_m)
+        return [Detection("source" if k == first else "artifact", d.lateral_m, d.axial_m, d.score, d.amplitude)
+                for k, d in enumerate(found)]
+
+
+def bench_inference(detector_names: tuple[str, ...] = ("amplitude_aware", "das"), n_frames: int = 200,
+                    seed: int = 0, threads: int = 2) -> dict[str, dict[str, float]]:
+    """ms per frame (median, p95) of each detector's `detect` on Table I frames (64 x 1024), same run.
+
+    For a learned detector also the network alone (batch 1, `inference_mode`, `threads` threads).
+    """
+    from hil.tracking.registry import make_detector
+    from sim_backends.acoustics import ProbeGeometry, random_scene, render_frames
+
+    torch.set_num_threads(threads)
+    geometry = ProbeGeometry()
+    rng = np.random.default_rng(seed)
+    scenes = [random_scene(rng) for _ in range(n_frames)]
+    data = render_frames(geometry, scenes, rng)
+    frames = [ChannelFrame(data[i], geometry.fs_hz, s.sound_speed_m_s, geometry.pitch_m, 0.0, i, i, 0)
+              for i, s in enumerate(scenes)]
+    figures: dict[str, dict[str, float]] = {}
+    for name in detector_names:
+        det = make_detector(name)
+        for f in frames[:10]:
+            det.detect(f)
+        times = []
+        for f in frames:
+            t = time.perf_counter()
+            det.detect(f)
+            times.append(time.perf_counter() - t)
+        times.sort()
+        row = {"median_ms": 1e3 * statistics.median(times), "p95_ms": 1e3 * times[int(0.95 * (len(times) - 1))]}
+        if isinstance(det, LearnedDetector):
+            net = []
+            x = torch.from_numpy(data[0].astype(np.float32))[None, None]
+            with torch.inference_mode():
+                for _ in range(n_frames):
+                    t = time.perf_counter()
+                    det.model(x)
+                    net.append(time.perf_counter() - t)
+            row["network_median_ms"] = 1e3 * statistics.median(net)
+        figures[name] = {k: round(v, 3) for k, v in row.items()}
+    return figures

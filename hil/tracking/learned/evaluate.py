@@ -1,0 +1,164 @@
+"""`hil evaluate`: detectors scored on a held-out simulated test set (Table I ranges by default).
+
+Per detector:
+- source recall: a source is found when a `source` detection lies within `match_mm` (2 mm) of it;
+- artifact chosen as tip: frames whose selected tip lies within `match_mm` of an artifact's label
+  and not within `match_mm` of the source, over the frames that hold an artifact (and over all);
+- localisation error of the nearest `source` detection within `error_mm` (5 mm) of the source,
+  per axis (signed error's mean, |error|'s median and p95), split by where the apex lies (inside
+  the aperture, |lateral| <= n * pitch / 2, or outside it) and by channel SNR (below / above
+  -1.5 dB, the middle of Table I's -5..2 dB);
+- the same for the selected tip, and the detector's ms per frame (median).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from drivers.interfaces import ChannelFrame
+from hil.config import ConfigError, SelectionSpec
+from hil.tracking.learned.dataset import CLASS_ARTIFACT, CLASS_SOURCE, Shard, iter_shards, load_manifest, render_shard
+from hil.tracking.registry import make_detector
+from hil.tracking.selection import select_tip
+from sim_backends.acoustics import ProbeGeometry
+
+__all__ = ["evaluate", "print_table"]
+
+SNR_SPLIT_DB = -1.5
+
+
+def _stats(err_mm: list[float]) -> dict[str, float]:
+    if not err_mm:
+        return {"n": 0, "mean": math.nan, "median_abs": math.nan, "p95_abs": math.nan}
+    a = np.asarray(err_mm)
+    return {"n": int(a.size), "mean": round(float(a.mean()), 4), "median_abs": round(float(np.median(np.abs(a))), 4),
+            "p95_abs": round(float(np.percentile(np.abs(a), 95)), 4)}
+
+
+def _test_shards(data: Path | None, n_frames: int, seed: int) -> list[Shard]:
+    if data is not None:
+        load_manifest(data)
+        return list(iter_shards(data))
+    return [render_shard(ProbeGeometry(), "amplitude_aware", seed, 0, n_frames)]
+
+
+def evaluate(names: list[str], data: Path | None = None, n_frames: int = 1000, seed: int = 12345,
+             match_mm: float = 2.0, error_mm: float = 5.0, console: Console | None = None) -> dict[str, Any]:
+    if not names:
+        raise ValueError("--detectors: no detector named")
+    detectors = []
+    for name in names:
+        try:
+            detectors.append(make_detector(name))
+        except ConfigError as exc:
+            raise ValueError(f"--detectors: {exc}") from None
+    shards = _test_shards(data, n_frames, seed)
+    spec = SelectionSpec()
+    figures: dict[str, Any] = {"test_set": str(data) if data else f"rendered amplitude_aware, seed {seed}",
+                               "frames": sum(s.n_frames for s in shards), "match_mm": match_mm,
+                               "error_mm": error_mm, "detectors": {}}
+    for name, det in zip(names, detectors, strict=True):
+        t_start = time.perf_counter()
+        found_in = found_out = n_in = n_out = 0
+        art_frames = art_chosen = art_chosen_all = tips = 0
+        errs: dict[str, dict[str, list[float]]] = {}
+        tip_errs: dict[str, dict[str, list[float]]] = {}
+        times: list[float] = []
+        for shard in shards:
+            half_aperture = shard.channel_data.shape[2] * shard.element_pitch_m / 2
+            for f in range(shard.n_frames):
+                frame = ChannelFrame(shard.channel_data[f], shard.fs_hz, float(shard.sound_speed_m_s[f]),
+                                     shard.element_pitch_m, float(shard.t0_s[f]), f, f, 0)
+                t = time.perf_counter()
+                dets = det.detect(frame)
+                times.append(time.perf_counter() - t)
+                tip = select_tip(dets, spec)
+                rows = shard.labels_of(f)
+                src = [r for r in rows if shard.label_class[r] == CLASS_SOURCE]
+                arts = [r for r in rows if shard.label_class[r] == CLASS_ARTIFACT]
+                snr_key = "snr_low" if shard.snr_db[f] < SNR_SPLIT_DB else "snr_high"
+                for r in src:
+                    sx, sz = 1e3 * float(shard.label_lateral_m[r]), 1e3 * float(shard.label_axial_m[r])
+                    inside = bool(abs(shard.label_lateral_m[r]) <= half_aperture)
+                    where = "inside" if inside else "outside"
+                    n_in, n_out = n_in + inside, n_out + (not inside)
+                    cands = [(math.hypot(1e3 * d.lateral_m - sx, 1e3 * d.axial_m - sz), d) for d in dets
+                             if d.label == "source"]
+                    if cands:
+                        dist, best = min(cands, key=lambda c: c[0])
+                        if dist <= match_mm:
+                            found_in, found_out = found_in + inside, found_out + (not inside)
+                        if dist <= error_mm:
+                            for key in (where, snr_key, f"{where}_{snr_key}"):
+                                e = errs.setdefault(key, {"lateral": [], "axial": []})
+                                e["lateral"].append(1e3 * best.lateral_m - sx)
+                                e["axial"].append(1e3 * best.axial_m - sz)
+                    if tip is not None:
+                        tips += 1
+                        if math.hypot(1e3 * tip.lateral_m - sx, 1e3 * tip.axial_m - sz) <= error_mm:
+                            for key in (where, snr_key):
+                                e = tip_errs.setdefault(key, {"lateral": [], "axial": []})
+                                e["lateral"].append(1e3 * tip.lateral_m - sx)
+                                e["axial"].append(1e3 * tip.axial_m - sz)
+                if arts:
+                    art_frames += 1
+                if tip is not None and arts:
+                    near_src = any(math.hypot(tip.lateral_m - shard.label_lateral_m[r], tip.axial_m
+                                              - shard.label_axial_m[r]) * 1e3 <= match_mm for r in src)
+                    near_art = any(math.hypot(tip.lateral_m - shard.label_lateral_m[r], tip.axial_m
+                                              - shard.label_axial_m[r]) * 1e3 <= match_mm for r in arts)
+                    if near_art and not near_src:
+                        art_chosen += 1
+                        art_chosen_all += 1
+        n_total = n_in + n_out
+        figures["detectors"][name] = {
+            "source_recall": round((found_in + found_out) / max(1, n_total), 4),
+            "source_recall_inside": round(found_in / max(1, n_in), 4),
+            "source_recall_outside": round(found_out / max(1, n_out), 4),
+            "sources_inside": n_in,
+            "sources_outside": n_out,
+            "tip_found_rate": round(tips / max(1, n_total), 4),
+            "artifact_chosen_as_tip_rate": round(art_chosen / max(1, art_frames), 4),
+            "artifact_chosen_as_tip_rate_all_frames": round(art_chosen_all / max(1, figures["frames"]), 4),
+            "frames_with_artifact": art_frames,
+            "localisation_mm": {k: {axis: _stats(v[axis]) for axis in ("lateral", "axial")}
+                                for k, v in sorted(errs.items())},
+            "tip_error_mm": {k: {axis: _stats(v[axis]) for axis in ("lateral", "axial")}
+                             for k, v in sorted(tip_errs.items())},
+            "detect_ms_median": round(1e3 * float(np.median(times)), 3),
+            "wall_s": round(time.perf_counter() - t_start, 1),
+            "checksum": getattr(det, "checksum", getattr(getattr(det, "inner", None), "checksum", "")),
+        }
+        if console is not None:
+            console.print(f"evaluated {name} in {figures['detectors'][name]['wall_s']} s")
+    return figures
+
+
+def print_table(figures: dict[str, Any], console: Console) -> None:
+    table = Table(title=f"hil evaluate: {figures['frames']} frames ({figures['test_set']})")
+    for col in ("detector", "recall", "in / out", "artifact as tip", "split", "lateral mean / med / p95 mm",
+                "axial mean / med / p95 mm", "n", "ms/frame"):
+        table.add_column(col)
+    for name, d in figures["detectors"].items():
+        first = True
+        for split in ("inside", "outside", "snr_low", "snr_high"):
+            loc = d["localisation_mm"].get(split)
+            if loc is None:
+                continue
+            lat, ax = loc["lateral"], loc["axial"]
+            table.add_row(
+                name if first else "", f"{100 * d['source_recall']:.2f} %" if first else "",
+                f"{100 * d['source_recall_inside']:.1f} / {100 * d['source_recall_outside']:.1f} %" if first else "",
+                f"{100 * d['artifact_chosen_as_tip_rate']:.2f} %" if first else "", split,
+                f"{lat['mean']:+.3f} / {lat['median_abs']:.3f} / {lat['p95_abs']:.3f}",
+                f"{ax['mean']:+.3f} / {ax['median_abs']:.3f} / {ax['p95_abs']:.3f}", str(lat["n"]),
+                f"{d['detect_ms_median']:.2f}" if first else "")
+            first = False
+    console.print(table)

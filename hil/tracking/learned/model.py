@@ -1,0 +1,325 @@
+"""A small CenterNet-style network on raw channel data, built for a 2-core CPU at 10 Hz.
+
+Why this shape and not the study's Faster R-CNN / ResNet-101 (92 ms per frame on a GPU): one
+frame holds at most a handful of waveforms, each a smooth arrival curve whose apex is the
+label, so a dense single-stage output (a per-class heatmap plus sub-cell offsets) needs no
+proposals, no ROI pooling and no ImageNet backbone.
+
+Input: raw counts, (batch, 1, samples, channels) on the model's canonical time grid (sample n at
+n / fs after the pulse; `prepare_frame` resamples any frame onto it). The forward pass divides each
+frame by its own largest absolute value, so the relative amplitudes of the waveforms in a frame
+(what tells a faint artifact from the tip) are kept and the absolute gain is not.
+
+Layers:
+- a learned filter bank along time with stride 4 (16 taps, 8 filters: a band-pass / quadrature
+  pair bank that downsamples without losing the carrier phase), BN, ReLU;
+- two convolutions across elements, (3 x 4, stride 4) then (3 x 3, stride 2): 64 -> 8 element
+  groups (run channels-last: oneDNN is 2-5 times faster on these small convolutions then);
+- the lateral dimension folded into the channels, so that every output lateral cell, including
+  the cells far beyond the aperture, can draw on every element group: the study pads the channel
+  data laterally for the same reason (an apex outside the aperture is extrapolated from the
+  visible part of its arrival curve);
+- a small temporal pyramid of 1-D convolutions (rows / 2, / 4, / 8, merged back by linear
+  upsampling and addition), which gives each output row a view of the curve's tilt over the next
+  ~60 rows (large dilations would do the same but are slow in oneDNN's 1-D path);
+- a 1 x 1 head: per lateral cell, 2 class logits (source, artifact) and 2 offsets (row, lateral).
+
+Output coordinates: a waveform is anchored at (its first arrival time, its apex lateral): the
+time is visible in the data even when the apex is not; given the lateral position and the
+sound speed the apex depth follows exactly: z = sqrt((c t)^2 - (x - e)^2), e the element
+nearest x (clipped to the array). Rows are `axial_stride` samples; lateral cells
+`lateral_cell_m` wide over `lateral_range_m`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = [
+    "ModelConfig",
+    "PANet",
+    "RawDetection",
+    "decode",
+    "encode_targets",
+    "first_arrival_s",
+    "prepare_samples",
+]
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    n_channels: int = 64
+    n_samples: int = 1024
+    fs_hz: float = 11.88e6
+    pitch_m: float = 0.3e-3
+    axial_stride: int = 4
+    lateral_range_m: tuple[float, float] = (-78e-3, 78e-3)
+    lateral_cell_m: float = 2e-3
+    stem_filters: int = 8
+    widths: tuple[int, int] = (32, 32)
+    head_width: int = 128
+    levels: int = 3                   # temporal pyramid: rows / 2, / 4, / 8
+    sigma_rows: float = 1.0           # target Gaussians, in rows and lateral cells
+    sigma_cells: float = 0.7
+    variant: str = "amplitude_aware"
+    extra: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def n_rows(self) -> int:
+        return self.n_samples // self.axial_stride
+
+    @property
+    def n_lateral(self) -> int:
+        lo, hi = self.lateral_range_m
+        return round((hi - lo) / self.lateral_cell_m)
+
+    @property
+    def element_lateral_m(self) -> npt.NDArray[np.float64]:
+        index = np.arange(self.n_channels, dtype=np.float64)
+        lateral: npt.NDArray[np.float64] = (index - (self.n_channels - 1) / 2) * self.pitch_m
+        return lateral
+
+    def to_dict(self) -> dict[str, object]:
+        d = asdict(self)
+        d["lateral_range_m"] = list(self.lateral_range_m)
+        d["widths"] = list(self.widths)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, object]) -> ModelConfig:
+        kw = dict(d)
+        for key in ("lateral_range_m", "widths"):
+            if key in kw:
+                kw[key] = tuple(kw[key])  # type: ignore[arg-type]
+        return cls(**kw)  # type: ignore[arg-type]
+
+
+class PANet(nn.Module):
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        if cfg.n_channels % 8 or cfg.n_samples % cfg.axial_stride:
+            raise ValueError("n_channels must be a multiple of 8 and n_samples of axial_stride")
+        self.cfg = cfg
+        w1, w2 = cfg.widths
+        s = cfg.axial_stride
+        taps = 4 * s
+        self.stem = nn.Sequential(
+            nn.Conv2d(1, cfg.stem_filters, (taps, 1), stride=(s, 1), padding=((taps - s) // 2, 0), bias=False),
+            nn.BatchNorm2d(cfg.stem_filters), nn.ReLU(inplace=True),
+        )
+        self.lateral = nn.Sequential(
+            nn.Conv2d(cfg.stem_filters, w1, (3, 4), stride=(1, 4), padding=(1, 0), bias=False), nn.BatchNorm2d(w1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(w1, w2, 3, stride=(1, 2), padding=1, bias=False), nn.BatchNorm2d(w2), nn.ReLU(inplace=True),
+        )
+        folded = w2 * (cfg.n_channels // 8)
+        h = cfg.head_width
+        self.fold = nn.Sequential(nn.Conv1d(folded, h, 3, padding=1, bias=False), nn.BatchNorm1d(h),
+                                  nn.ReLU(inplace=True))
+        def conv(stride: int = 1) -> nn.Sequential:
+            return nn.Sequential(nn.Conv1d(h, h, 3, stride=stride, padding=1, bias=False), nn.BatchNorm1d(h),
+                                 nn.ReLU(inplace=True))
+
+        self.local = conv()
+        self.down = nn.ModuleList(conv(2) for _ in range(cfg.levels))
+        self.bottom = conv()
+        self.merge = conv()
+        self.head = nn.Conv1d(h, 4 * cfg.n_lateral, 1)
+        bias = self.head.bias
+        assert bias is not None
+        with torch.no_grad():
+            bias.zero_()
+            bias[: 2 * cfg.n_lateral].fill_(-2.19)     # heat prior 0.1
+            bias[2 * cfg.n_lateral :].fill_(0.5)       # offsets start mid-cell
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 1, S, C) counts -> (B, 4, rows, lateral): source logit, artifact logit, row off, lateral off."""
+        scale = x.abs().amax(dim=(2, 3), keepdim=True).clamp_min(1e-12)
+        y = self.stem(x / scale).contiguous(memory_format=torch.channels_last)
+        y = self.lateral(y)                               # (B, w2, rows, 8)
+        b, c, r, w = y.shape
+        y = y.permute(0, 1, 3, 2).reshape(b, c * w, r)
+        y = self.fold(y)
+        y = self.local(y)
+        skips = [y]
+        for block in self.down:
+            skips.append(block(skips[-1]))
+        z = self.bottom(skips[-1])
+        for skip in reversed(skips[:-1]):
+            z = skip + F.interpolate(z, size=skip.shape[-1], mode="linear", align_corners=False)
+        y = self.merge(z)
+        out: torch.Tensor = self.head(y)                  # (B, 4 * L, rows)
+        return out.view(b, 4, self.cfg.n_lateral, r).transpose(2, 3)
+
+
+def prepare_samples(
+    samples: npt.NDArray[np.generic], fs_hz: float, t0_s: float, cfg: ModelConfig
+) -> npt.NDArray[np.float32]:
+    """A (samples, channels) frame on the model's time grid (n / fs_model, n < n_samples), float32.
+
+    Linear interpolation when the rate or t0 differs; zeros where the frame has no data.
+    """
+    if samples.ndim != 2:
+        raise ValueError(f"a frame must be 2-D (samples, channels), not {samples.shape}")
+    n_s, n_ch = samples.shape
+    if n_ch != cfg.n_channels:
+        raise ValueError(f"the model expects {cfg.n_channels} channels, the frame has {n_ch}")
+    x = samples.astype(np.float32, copy=False)
+    out = np.zeros((cfg.n_samples, n_ch), dtype=np.float32)
+    shift = t0_s * fs_hz
+    if math.isclose(fs_hz, cfg.fs_hz, rel_tol=1e-9) and abs(shift - round(shift)) < 1e-6:
+        k = round(shift)              # frame sample j is model sample j + k
+        lo, hi = max(0, k), min(cfg.n_samples, n_s + k)
+        if hi > lo:
+            out[lo:hi] = x[lo - k : hi - k]
+        return out
+    pos = (np.arange(cfg.n_samples) / cfg.fs_hz - t0_s) * fs_hz
+    ok = (pos >= 0) & (pos <= n_s - 1)
+    p = pos[ok]
+    i0 = np.minimum(np.floor(p).astype(np.int64), max(n_s - 2, 0))
+    frac = (p - i0).astype(np.float32)[:, None]
+    if n_s == 1:
+        out[ok] = x[0]
+        return out
+    out[ok] = x[i0] * (1 - frac) + x[i0 + 1] * frac
+    return out
+
+
+def _nearest_element(lateral_m: npt.ArrayLike, cfg: ModelConfig) -> npt.NDArray[np.float64]:
+    xe = cfg.element_lateral_m
+    idx = np.clip(np.rint(np.asarray(lateral_m, dtype=np.float64) / cfg.pitch_m + (cfg.n_channels - 1) / 2),
+                  0, cfg.n_channels - 1)
+    near: npt.NDArray[np.float64] = np.asarray(xe[idx.astype(np.int64)], dtype=np.float64)
+    return near
+
+
+def first_arrival_s(lateral_m: npt.ArrayLike, axial_m: npt.ArrayLike, c: npt.ArrayLike,
+                    cfg: ModelConfig) -> npt.NDArray[np.float64]:
+    """One-way time from (lateral, axial) to the nearest element: the anchor row's time."""
+    x = np.asarray(lateral_m, dtype=np.float64)
+    dx = x - _nearest_element(x, cfg)
+    return np.asarray(np.hypot(dx, np.asarray(axial_m, dtype=np.float64)) / np.asarray(c, dtype=np.float64))
+
+
+def encode_targets(
+    frames: npt.NDArray[np.int64], classes: npt.NDArray[np.int64], lateral_m: npt.NDArray[np.float64],
+    axial_m: npt.NDArray[np.float64], c: npt.NDArray[np.float64], n_frames: int, cfg: ModelConfig,
+    row_offset: npt.NDArray[np.int64] | None = None, n_rows: int | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Heatmap targets (B, 2, R, L), offset targets (B, 2, R, L) and the positive mask (B, R, L).
+
+    `row_offset` (per label, rows) and `n_rows`: targets for a crop of the time axis starting at
+    that row. Labels whose anchor falls off the grid (apex time past the recording or the crop,
+    lateral past the range) are dropped: they cannot be detected there.
+    """
+    R, L = n_rows or cfg.n_rows, cfg.n_lateral
+    heat = torch.zeros(n_frames, 2, R, L)
+    offs = torch.zeros(n_frames, 2, R, L)
+    mask = torch.zeros(n_frames, R, L, dtype=torch.bool)
+    u = first_arrival_s(lateral_m, axial_m, c, cfg) * cfg.fs_hz / cfg.axial_stride
+    if row_offset is not None:
+        u = u - row_offset
+    v = (lateral_m - cfg.lateral_range_m[0]) / cfg.lateral_cell_m
+    i, j = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+    keep = (i >= 0) & (i < R) & (j >= 0) & (j < L)
+    rows = torch.arange(R, dtype=torch.float32)[:, None]
+    cols = torch.arange(L, dtype=torch.float32)[None, :]
+    for k in np.flatnonzero(keep):
+        f, cls = int(frames[k]), int(classes[k])
+        g = torch.exp(-0.5 * (((rows - float(i[k])) / cfg.sigma_rows) ** 2
+                              + ((cols - float(j[k])) / cfg.sigma_cells) ** 2))
+        torch.maximum(heat[f, cls], g, out=heat[f, cls])
+        heat[f, cls, i[k], j[k]] = 1.0
+        offs[f, 0, i[k], j[k]] = float(u[k] - i[k])
+        offs[f, 1, i[k], j[k]] = float(v[k] - j[k])
+        mask[f, i[k], j[k]] = True
+    return heat, offs, mask
+
+
+def focal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """CenterNet's penalty-reduced focal loss, normalised by the number of positives."""
+    p = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
+    pos = target.eq(1.0).float()
+    neg = 1.0 - pos
+    pos_loss = -(torch.log(p) * (1 - p) ** 2 * pos).sum()
+    neg_loss = -(torch.log(1 - p) * p**2 * (1 - target) ** 4 * neg).sum()
+    return (pos_loss + neg_loss) / pos.sum().clamp_min(1.0)
+
+
+def loss_terms(out: torch.Tensor, heat: torch.Tensor, offs: torch.Tensor, mask: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(heatmap focal loss, offset L1 at the positive cells)."""
+    hm = focal_loss(out[:, :2], heat)
+    m = mask[:, None].expand(-1, 2, -1, -1)
+    n = mask.sum().clamp_min(1)
+    off = (out[:, 2:] - offs).abs()[m].sum() / n
+    return hm, off
+
+
+@dataclass(frozen=True)
+class RawDetection:
+    cls: int                 # 0 source, 1 artifact
+    lateral_m: float
+    axial_m: float
+    score: float
+
+
+MASS_WINDOW = (3, 3)        # (rows, lateral cells) summed for a detection's score
+
+
+def target_mass(cfg: ModelConfig, window: tuple[int, int] = MASS_WINDOW) -> float:
+    """Sum of a target Gaussian over `window` cells around its centre: a perfect peak's evidence."""
+    rows = sum(math.exp(-0.5 * (k / cfg.sigma_rows) ** 2) for k in range(-(window[0] // 2), window[0] // 2 + 1))
+    cols = sum(math.exp(-0.5 * (k / cfg.sigma_cells) ** 2) for k in range(-(window[1] // 2), window[1] // 2 + 1))
+    return rows * cols
+
+
+def decode(out: torch.Tensor, sound_speed_m_s: float, cfg: ModelConfig, threshold: float = 0.3,
+           max_detections: int = 6, min_separation_m: float = 3e-3, score_mode: str = "mass",
+           ) -> list[RawDetection]:
+    """Detections of one frame's output (4, R, L).
+
+    Candidates: 3 x 3 local maxima of each class's heatmap whose peak exceeds `threshold`. Score:
+    with `score_mode="mass"`, the heat summed over `MASS_WINDOW` (3 x 3 cells) around the peak
+    over what a perfect prediction of the target Gaussian holds there, clipped to 0..1 (a peak
+    whose centre falls between two cells splits its probability between them; the sum does not).
+    A wider window (3 x 7, the lateral ridge of an apex outside the aperture) was tried: its
+    score separated right from wrong detections worse (top-bin precision 0.55 against 0.91).
+    With `"peak"`, the peak probability. Strongest first, a candidate within `min_separation_m` of a
+    stronger one (of either class: one waveform is one detection) is dropped.
+    """
+    heat = torch.sigmoid(out[:2])
+    peaks = heat == F.max_pool2d(heat[None], 3, stride=1, padding=1)[0]
+    cand = torch.nonzero(peaks & (heat > threshold))
+    if cand.numel() == 0:
+        return []
+    if score_mode == "mass":
+        wr, wc = MASS_WINDOW
+        mass = F.avg_pool2d(heat[None], (wr, wc), stride=1, padding=(wr // 2, wc // 2), count_include_pad=True)[0]
+        mass = mass * (wr * wc / target_mass(cfg))
+        scores = mass[cand[:, 0], cand[:, 1], cand[:, 2]].clamp(0.0, 1.0)
+    else:
+        scores = heat[cand[:, 0], cand[:, 1], cand[:, 2]]
+    order = torch.argsort(scores, descending=True)[: 4 * max_detections]
+    picked = cand[order]
+    off = out[2:, picked[:, 1], picked[:, 2]].numpy()
+    cells, values = picked.numpy(), scores[order].numpy()
+    t = (cells[:, 1] + off[0]) * cfg.axial_stride / cfg.fs_hz
+    x = cfg.lateral_range_m[0] + (cells[:, 2] + off[1]) * cfg.lateral_cell_m
+    dx = x - _nearest_element(x, cfg)
+    z = np.sqrt(np.maximum(np.square(sound_speed_m_s * t) - np.square(dx), 0.0))
+    found: list[RawDetection] = []
+    for k in range(len(values)):
+        if any(math.hypot(x[k] - d.lateral_m, z[k] - d.axial_m) < min_separation_m for d in found):
+            continue
+        found.append(RawDetection(int(cells[k, 0]), float(x[k]), float(z[k]), float(values[k])))
+        if len(found) == max_detections:
+            break
+    return found

@@ -1,0 +1,344 @@
+"""`hil train`: fit the network to a `hil dataset` folder; reproducible from the seed.
+
+One process: CPU (threads from `threads`) or the first CUDA device when there is one. Several:
+launch with `torchrun --nproc-per-node N -m hil.tracking.learned.train --data ... --out ...`
+(or `torchrun ... $(which hil) train ...`): when WORLD_SIZE > 1 the process group is initialised
+from the environment (env://; NCCL on CUDA, Gloo on CPU), the model is wrapped in
+DistributedDataParallel, each rank takes its own slice of every epoch's shuffled order, and rank 0
+alone writes the weights.
+
+The weights file is a `torch.save` dict read with `weights_only=True`:
+{"format": "hil-learned-v1", "variant", "config": ModelConfig.to_dict(), "state_dict",
+"training": {seed, epochs, steps, batch_size, lr, frames, final losses, wall_s, ...}}; beside it
+`<file>.sha256` holds "<hex digest>  <file name>" (the `sha256sum` format).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import random
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from hil.checksums import sha256_file
+from hil.tracking.learned.dataset import Shard, iter_shards, load_manifest
+from hil.tracking.learned.model import ModelConfig, PANet, encode_targets, first_arrival_s, loss_terms
+
+__all__ = ["TrainConfig", "TrainResult", "sha256_of", "train", "write_weights"]
+
+WEIGHTS_FORMAT = "hil-learned-v1"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    data: Path
+    out: Path
+    seed: int = 0
+    epochs: float = 4.0               # fractional epochs allowed (a time-boxed run)
+    batch_size: int = 32
+    lr: float = 3e-3
+    weight_decay: float = 1e-4
+    max_frames: int | None = None     # use only the first N frames of the dataset
+    threads: int = 2
+    offset_weight: float = 1.0
+    checkpoint_every: int = 0         # also write the weights every N steps (0: only at the end)
+    crop_samples: int | None = 512    # train on time crops holding the labels (half the cost); None: whole
+
+
+@dataclass
+class TrainResult:
+    out: Path
+    sha256: str
+    steps: int
+    losses: list[float] = field(default_factory=list)     # per step: heatmap + offset
+    wall_s: float = 0.0
+    device: str = "cpu"
+
+
+sha256_of = sha256_file  # the weights file's identity, checked against its .sha256 beside it
+
+
+def write_weights(path: Path, model: nn.Module, cfg: ModelConfig, training: dict[str, Any]) -> str:
+    """Save the weights and the `.sha256` beside them; returns the digest."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    torch.save({"format": WEIGHTS_FORMAT, "variant": cfg.variant, "config": cfg.to_dict(), "state_dict": state,
+                "training": training}, path)
+    digest = sha256_of(path)
+    path.with_name(path.name + ".sha256").write_text(f"{digest}  {path.name}\n")
+    return digest
+
+
+def _load_frames(data: Path, max_frames: int | None) -> tuple[list[Shard], str, int]:
+    manifest = load_manifest(data)
+    shards: list[Shard] = []
+    total = 0
+    for shard in iter_shards(data):
+        if max_frames is not None and total + shard.n_frames > max_frames:
+            keep = max_frames - total
+            if keep <= 0:
+                break
+            sel = shard.label_frame < keep
+            shard = Shard(shard.channel_data[:keep], shard.fs_hz, shard.element_pitch_m, shard.sound_speed_m_s[:keep],
+                          shard.t0_s[:keep], shard.snr_db[:keep], shard.label_frame[sel], shard.label_class[sel],
+                          shard.label_lateral_m[sel], shard.label_axial_m[sel], shard.label_amplitude[sel],
+                          shard.label_diameter_m[sel])
+        shards.append(shard)
+        total += shard.n_frames
+    return shards, str(manifest.get("variant", "amplitude_aware")), total
+
+
+_CROP_ALIGN = 32            # samples: the stride (4) times the temporal pyramid's 8
+
+
+def _crop_start(anchors: np.ndarray, crop: int, n_samples: int, rng: np.random.Generator) -> int:
+    """A random crop start (multiple of 32) keeping every anchor 64 samples in and 192 before the end.
+
+    The margin after an anchor holds the rest of its arrival curve (up to ~150 samples for an apex
+    far outside the aperture); when the labels spread wider than a crop, it centres on the first.
+    """
+    hi_start = n_samples - crop
+    lo = int(np.max(anchors)) + 192 - crop if anchors.size else 0
+    hi = int(np.min(anchors)) - 64 if anchors.size else hi_start
+    lo, hi = max(0, lo), min(hi_start, hi)
+    if lo > hi:
+        centre = int(np.min(anchors)) - crop // 3 if anchors.size else 0
+        lo = hi = min(max(0, centre), hi_start)
+    start = int(rng.integers(lo, hi + 1))
+    return min(hi_start, (start // _CROP_ALIGN) * _CROP_ALIGN)
+
+
+def _batch(shards: list[Shard], index: np.ndarray, offsets: np.ndarray, cfg: ModelConfig,
+           crop: int | None = None, rng: np.random.Generator | None = None,
+           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Inputs (B, 1, S, C) and targets for global frame indices `index` (optionally time-cropped)."""
+    xs, lf, lc, lx, lz, lv, lo = [], [], [], [], [], [], []
+    n_s = cfg.n_samples
+    for b, g in enumerate(index):
+        s = int(np.searchsorted(offsets, g, side="right") - 1)
+        shard, f = shards[s], int(g - offsets[s])
+        rows = shard.labels_of(f)
+        c = float(shard.sound_speed_m_s[f])
+        start = 0
+        if crop is not None and rng is not None and crop < n_s:
+            anchors = first_arrival_s(shard.label_lateral_m[rows], shard.label_axial_m[rows], c, cfg) * cfg.fs_hz
+            start = _crop_start(anchors[anchors < n_s], crop, n_s, rng)
+            xs.append(shard.channel_data[f, start : start + crop])
+        else:
+            xs.append(shard.channel_data[f])
+        lf.append(np.full(rows.size, b))
+        lc.append(shard.label_class[rows])
+        lx.append(shard.label_lateral_m[rows])
+        lz.append(shard.label_axial_m[rows])
+        lv.append(np.full(rows.size, c))
+        lo.append(np.full(rows.size, start // cfg.axial_stride))
+    x = torch.from_numpy(np.stack(xs).astype(np.float32))[:, None]
+    heat, offs, mask = encode_targets(np.concatenate(lf), np.concatenate(lc), np.concatenate(lx),
+                                      np.concatenate(lz), np.concatenate(lv), len(index), cfg,
+                                      row_offset=np.concatenate(lo), n_rows=x.shape[2] // cfg.axial_stride)
+    return x, heat, offs, mask
+
+
+def train(tc: TrainConfig, progress: Callable[[int, int, float], None] | None = None) -> TrainResult | None:
+    """Train; returns the result on rank 0 (None on the other ranks). `progress(step, steps, loss)`."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    distributed = world > 1
+    if distributed:
+        import torch.distributed as dist
+
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo", init_method="env://")
+    if torch.cuda.is_available():
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        device = torch.device("cuda", local)
+        torch.cuda.set_device(device)
+    else:
+        device = torch.device("cpu")
+        torch.set_num_threads(max(1, tc.threads))
+    random.seed(tc.seed)
+    np.random.seed(tc.seed % (1 << 32))
+    torch.manual_seed(tc.seed)
+
+    shards, variant, n_frames = _load_frames(tc.data, tc.max_frames)
+    if n_frames < tc.batch_size:
+        raise ValueError(f"{tc.data}: {n_frames} frames, fewer than one batch of {tc.batch_size}")
+    first = shards[0]
+    cfg = ModelConfig(n_channels=first.channel_data.shape[2], n_samples=first.channel_data.shape[1],
+                      fs_hz=first.fs_hz, pitch_m=first.element_pitch_m, variant=variant)
+    offsets = np.cumsum([0] + [s.n_frames for s in shards])
+    model: nn.Module = PANet(cfg).to(device)
+    if device.type == "cpu":
+        model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    core = model
+    if distributed:
+        model = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    per_rank = tc.batch_size
+    steps_per_epoch = n_frames // (per_rank * world)
+    steps = max(1, math.ceil(tc.epochs * steps_per_epoch))
+    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tc.lr, total_steps=steps, pct_start=0.1)
+    rng = np.random.default_rng(tc.seed)
+    crop_rng = np.random.default_rng([tc.seed, rank, 7])
+    result = TrainResult(tc.out, "", steps, device=str(device))
+    t_start = time.perf_counter()
+    order = rng.permutation(n_frames)
+    cursor = 0
+    model.train()
+    for step in range(steps):
+        if cursor + per_rank * world > n_frames:
+            order, cursor = rng.permutation(n_frames), 0
+        chunk = order[cursor : cursor + per_rank * world]
+        cursor += per_rank * world
+        x, heat, offs, mask = _batch(shards, chunk[rank::world], offsets, cfg, tc.crop_samples, crop_rng)
+        x, heat, offs, mask = x.to(device), heat.to(device), offs.to(device), mask.to(device)
+        out = model(x)
+        hm, off = loss_terms(out, heat, offs, mask)
+        loss = hm + tc.offset_weight * off
+        opt.zero_grad(set_to_none=True)
+        loss.backward()  # type: ignore[no-untyped-call]
+        nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+        opt.step()
+        sched.step()
+        value = float(loss.detach())
+        result.losses.append(value)
+        if progress is not None and rank == 0:
+            progress(step + 1, steps, value)
+        if rank == 0 and tc.checkpoint_every and (step + 1) % tc.checkpoint_every == 0 and step + 1 < steps:
+            core.eval()
+            write_weights(tc.out.with_name(tc.out.stem + ".partial.pt"), core, cfg,
+                          {"seed": tc.seed, "steps_done": step + 1, "steps": steps})
+            core.train()
+    result.wall_s = time.perf_counter() - t_start
+    if rank == 0:
+        tail = result.losses[-max(1, steps // 20):]
+        training = {"seed": tc.seed, "epochs": tc.epochs, "steps": steps, "batch_size": tc.batch_size,
+                    "world_size": world, "lr": tc.lr, "crop_samples": tc.crop_samples, "frames": n_frames,
+                    "data": str(tc.data),
+                    "final_loss": float(np.mean(tail)), "wall_s": round(result.wall_s, 1), "device": str(device),
+                    "torch": str(torch.__version__)}
+        core.eval()
+        result.sha256 = write_weights(tc.out, core, cfg, training)
+    if distributed:
+        import torch.distributed as dist
+
+        dist.barrier()
+        dist.destroy_process_group()
+    return result if rank == 0 else None
+
+
+def _isotonic(y: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Pool-adjacent-violators: the non-decreasing fit of `y` with weights `w`."""
+    vals, wts, counts = [], [], []
+    for yi, wi in zip(y.tolist(), w.tolist(), strict=True):
+        vals.append(yi)
+        wts.append(wi)
+        counts.append(1)
+        while len(vals) > 1 and vals[-2] > vals[-1]:
+            wsum = wts[-2] + wts[-1]
+            merged = (vals[-2] * wts[-2] + vals[-1] * wts[-1]) / wsum
+            c = counts[-2] + counts[-1]
+            del vals[-1], wts[-1], counts[-1]
+            vals[-1], wts[-1], counts[-1] = merged, wsum, c
+    return np.repeat(vals, counts)
+
+
+def calibrate_scores(weights: Path, n_frames: int = 2000, seed: int = 777, match_mm: float = 5.0,
+                     n_bins: int = 20) -> dict[str, Any]:
+    """Map the raw heat evidence to the probability that a detection is right; store it in the file.
+
+    Renders `n_frames` held-out frames of the file's variant (seed `seed`, not a training seed),
+    runs the network with no calibration and a low threshold, calls a detection right when a
+    label of its class lies within `match_mm`, bins the raw scores by quantile, and fits a
+    non-decreasing map (isotonic regression) from raw score to the fraction right. The map is
+    written into the weights file (`score_calibration`) and the `.sha256` rewritten.
+    """
+    from drivers.interfaces import ChannelFrame
+    from hil.tracking.learned.dataset import render_shard
+    from hil.tracking.learned.model import decode, prepare_samples
+    from sim_backends.acoustics import ProbeGeometry
+
+    payload = torch.load(weights, map_location="cpu", weights_only=True)
+    cfg = ModelConfig.from_dict(payload["config"])
+    model = PANet(cfg)
+    model.load_state_dict(payload["state_dict"])
+    model.eval()
+    shard = render_shard(ProbeGeometry(), cfg.variant, seed, 0, n_frames)
+    raw: list[float] = []
+    right: list[float] = []
+    for f in range(shard.n_frames):
+        frame = ChannelFrame(shard.channel_data[f], shard.fs_hz, float(shard.sound_speed_m_s[f]),
+                             shard.element_pitch_m, 0.0, f, f, 0)
+        x = prepare_samples(frame.samples, frame.fs_hz, 0.0, cfg)
+        with torch.inference_mode():
+            out = model(torch.from_numpy(x)[None, None])[0]
+        rows = shard.labels_of(f)
+        for d in decode(out, frame.sound_speed_m_s, cfg, threshold=0.1):
+            ok = any(int(shard.label_class[r]) == d.cls and 1e3 * math.hypot(
+                d.lateral_m - shard.label_lateral_m[r], d.axial_m - shard.label_axial_m[r]) <= match_mm for r in rows)
+            raw.append(d.score)
+            right.append(float(ok))
+    r, y = np.asarray(raw), np.asarray(right)
+    order = np.argsort(r, kind="stable")
+    r, y = r[order], y[order]
+    edges = np.unique(np.quantile(r, np.linspace(0, 1, n_bins + 1)))
+    idx = np.clip(np.searchsorted(edges, r, side="right") - 1, 0, len(edges) - 2)
+    centres, precision, weight = [], [], []
+    for b in range(len(edges) - 1):
+        sel = idx == b
+        if sel.any():
+            centres.append(float(r[sel].mean()))
+            precision.append(float(y[sel].mean()))
+            weight.append(float(sel.sum()))
+    fitted = _isotonic(np.asarray(precision), np.asarray(weight))
+    calibration = {"raw": [0.0, *centres, 1.0], "calibrated": [0.0, *[round(float(v), 4) for v in fitted],
+                                                                 float(max(fitted[-1], fitted.max()))],
+                   "frames": n_frames, "seed": seed, "match_mm": match_mm, "detections": int(r.size),
+                   "precision": round(float(y.mean()), 4)}
+    payload["score_calibration"] = calibration
+    torch.save(payload, weights)
+    digest = sha256_of(weights)
+    weights.with_name(weights.name + ".sha256").write_text(f"{digest}  {weights.name}\n")
+    calibration["sha256"] = digest
+    return calibration
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point for torchrun (`python -m hil.tracking.learned.train`)."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--epochs", type=float, default=4.0)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=3e-3)
+    p.add_argument("--max-frames", type=int, default=None)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--calibrate-frames", type=int, default=2000, help="score calibration frames (0: none)")
+    p.add_argument("--calibrate-only", action="store_true", help="only (re)calibrate the scores of --out")
+    a = p.parse_args(argv)
+    if a.calibrate_only:
+        torch.set_num_threads(max(1, a.threads))
+        print(calibrate_scores(a.out, a.calibrate_frames))
+        return
+    if a.data is None:
+        p.error("--data is required (unless --calibrate-only)")
+    res = train(TrainConfig(a.data, a.out, a.seed, a.epochs, a.batch_size, a.lr, max_frames=a.max_frames,
+                            threads=a.threads),
+                progress=lambda s, n, v: print(f"step {s}/{n} loss {v:.4f}") if s % 50 == 0 or s == n else None)
+    if res is not None:
+        print(f"wrote {res.out} sha256 {res.sha256} in {res.wall_s:.1f} s")
+        if a.calibrate_frames > 0:
+            print(calibrate_scores(res.out, a.calibrate_frames))
+
+
+if __name__ == "__main__":
+    main()

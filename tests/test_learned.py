@@ -1,0 +1,239 @@
+"""The learned detector: dataset labels, target geometry, training, the shipped model, `hil detect`."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from drivers.interfaces import ChannelFrame
+from hil.cli import app
+from hil.config import SelectionSpec
+from hil.tracking.detection import Detection
+from hil.tracking.learned.dataset import (
+    CLASS_ARTIFACT,
+    CLASS_SOURCE,
+    iter_shards,
+    load_manifest,
+    render_shard,
+    write_dataset,
+)
+from hil.tracking.learned.detector import MODELS_DIR, LearnedDetector, ProximalRule
+from hil.tracking.learned.model import ModelConfig, decode, encode_targets, prepare_samples
+from hil.tracking.learned.train import TrainConfig, train
+from hil.tracking.registry import DETECTORS
+from hil.tracking.selection import select_tip
+from sim_backends.acoustics import ProbeGeometry, Sphere, render_frame
+
+runner = CliRunner()
+SHIPPED = MODELS_DIR / "amplitude_aware.pt"
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread(monkeypatch: pytest.MonkeyPatch) -> None:
+    """One torch thread: on a shared, oversubscribed CI core two threads are several times slower."""
+    monkeypatch.setenv("HIL_TORCH_THREADS", "1")
+
+
+# -- dataset -----------------------------------------------------------------------------------
+
+
+def test_dataset_labels_and_format(tmp_path: Path) -> None:
+    manifest = write_dataset(tmp_path / "ds", 10, seed=3, shard_frames=4)
+    assert manifest["shards"] == ["shard-00000.npz", "shard-00001.npz", "shard-00002.npz"]
+    assert load_manifest(tmp_path / "ds")["frames"] == 10
+    shards = list(iter_shards(tmp_path / "ds"))
+    assert [s.n_frames for s in shards] == [4, 4, 2]
+    for s in shards:
+        assert s.channel_data.dtype == np.int16 and s.channel_data.shape[1:] == (1024, 64)
+        for f in range(s.n_frames):
+            rows = s.labels_of(f)
+            classes = s.label_class[rows]
+            assert (classes == CLASS_SOURCE).sum() == 1 and (classes == CLASS_ARTIFACT).sum() <= 1
+            src = rows[classes == CLASS_SOURCE][0]
+            assert abs(s.label_lateral_m[src]) <= 74.3e-3 + 1e-12 and 20e-3 <= s.label_axial_m[src] <= 100e-3
+            assert 0.9e-3 <= s.label_diameter_m[src] <= 2.1e-3 and 0.7 <= s.label_amplitude[src] <= 1.1
+            for art in rows[classes == CLASS_ARTIFACT]:
+                # the apex of a reflection lies at least as deep as its source (triangle inequality)
+                assert s.label_axial_m[art] >= s.label_axial_m[src] - 1e-9
+            assert 1440 <= s.sound_speed_m_s[f] <= 1640 and -5 <= s.snr_db[f] <= 2
+    again = render_shard(ProbeGeometry(), "amplitude_aware", 3, 1, 4)
+    assert np.array_equal(again.channel_data, shards[1].channel_data)
+
+
+def test_point_source_variant_labels() -> None:
+    s = render_shard(ProbeGeometry(), "point_source", 5, 0, 20)
+    assert np.allclose(s.label_diameter_m, 0.1e-3)
+    arts = s.label_class == CLASS_ARTIFACT
+    assert arts.any() and np.all((s.label_amplitude[arts] >= 0.7) & (s.label_amplitude[arts] <= 1.1))
+
+
+# -- target geometry ---------------------------------------------------------------------------
+
+
+def test_targets_decode_back_to_the_labels() -> None:
+    cfg = ModelConfig()
+    lat = np.array([0.0031, -0.0412, 0.0700, 0.0055])
+    ax = np.array([0.0407, 0.0253, 0.0981, 0.0600])
+    cls = np.array([0, 0, 0, 1])
+    c = np.array([1540.0, 1540.0, 1540.0, 1540.0])
+    heat, offs, _ = encode_targets(np.arange(4), cls, lat, ax, c, 4, cfg)
+    for k in range(4):
+        logits = torch.logit(heat[k].clamp(1e-6, 1 - 1e-6))
+        found = decode(torch.cat([logits, offs[k]]), 1540.0, cfg, threshold=0.99)
+        assert len(found) == 1 and found[0].cls == cls[k]
+        assert found[0].lateral_m == pytest.approx(lat[k], abs=1e-7)
+        assert found[0].axial_m == pytest.approx(ax[k], abs=1e-7)
+
+
+def test_prepare_samples_shifts_and_resamples() -> None:
+    cfg = ModelConfig()
+    x = np.zeros((700, 64), dtype=np.int16)
+    x[100, 5] = 1000
+    shifted = prepare_samples(x, cfg.fs_hz, 20 / cfg.fs_hz, cfg)
+    assert shifted.shape == (1024, 64) and shifted[120, 5] == 1000 and shifted[:, 5].sum() == 1000
+    slow = np.zeros((600, 64), dtype=np.float32)
+    slow[:, 0] = np.arange(600)
+    out = prepare_samples(slow, cfg.fs_hz / 2, 0.0, cfg)
+    assert out[200, 0] == pytest.approx(100.0) and out[1023, 0] == pytest.approx(511.5)
+
+
+# -- training ----------------------------------------------------------------------------------
+
+
+def test_training_a_few_steps_lowers_the_loss(tmp_path: Path) -> None:
+    write_dataset(tmp_path / "tiny", 48, seed=11, shard_frames=24)
+    out = tmp_path / "tiny.pt"
+    result = train(TrainConfig(tmp_path / "tiny", out, seed=4, epochs=4.0, batch_size=8, lr=3e-3, threads=1))
+    assert result is not None and result.steps == 24
+    first, last = np.mean(result.losses[:4]), np.mean(result.losses[-4:])
+    assert last < 0.7 * first
+    digest = hashlib.sha256(out.read_bytes()).hexdigest()
+    assert (tmp_path / "tiny.pt.sha256").read_text().split()[0] == digest == result.sha256
+    det = LearnedDetector(out)
+    assert det.name == "amplitude_aware" and det.checksum == digest
+    (tmp_path / "tiny.pt.sha256").write_text("0" * 64 + "  tiny.pt\n")
+    with pytest.raises(ValueError, match="does not match"):
+        LearnedDetector(out)
+
+
+# -- the shipped model -------------------------------------------------------------------------
+
+
+def test_shipped_model_checksum_matches() -> None:
+    sidecar = SHIPPED.with_name(SHIPPED.name + ".sha256")
+    assert SHIPPED.stat().st_size < 4_000_000
+    assert sidecar.read_text().split()[0] == hashlib.sha256(SHIPPED.read_bytes()).hexdigest()
+    det = DETECTORS["amplitude_aware"]()
+    assert det.name == "amplitude_aware" and getattr(det, "checksum", "") == sidecar.read_text().split()[0]
+
+
+def _fixed_frames() -> tuple[list[ChannelFrame], list[tuple[float, float]]]:
+    g = ProbeGeometry()
+    truth = [(2.0e-3, 40e-3), (-5.0e-3, 30e-3), (0.0, 70e-3)]
+    frames = []
+    for k, (x, z) in enumerate(truth):
+        samples = render_frame(g, [Sphere(x, z, 1.5e-3, 1.0)], 1540.0, 0.0, np.random.default_rng(100 + k))
+        frames.append(ChannelFrame(samples, g.fs_hz, 1540.0, g.pitch_m, 0.0, k, k, 0))
+    return frames, truth
+
+
+def test_detections_on_fixed_frames_are_stable_and_on_the_tip() -> None:
+    det = LearnedDetector(SHIPPED)
+    frames, truth = _fixed_frames()
+    for frame, (x, z) in zip(frames, truth, strict=True):
+        first, second = det.detect(frame), det.detect(frame)
+        assert first == second
+        tip = select_tip(first, SelectionSpec())
+        assert tip is not None and tip.score > 0.5
+        assert abs(tip.lateral_m - x) < 1.0e-3 and abs(tip.axial_m - z) < 0.5e-3
+
+
+def test_proximal_rule_reports_the_shallowest_waveform() -> None:
+    class Fixed:
+        name = "fixed"
+
+        def detect(self, frame: ChannelFrame) -> list[Detection]:
+            return [Detection("source", 0.0, 0.040, 0.9, 0.9), Detection("source", 1e-3, 0.030, 0.5, 0.1),
+                    Detection("artifact", 0.0, 0.020, 0.1, 0.05)]
+
+    frames, _ = _fixed_frames()
+    found = ProximalRule(Fixed(), "p", min_score=0.3).detect(frames[0])
+    assert [d.label for d in found] == ["artifact", "source"]
+    assert select_tip(found, SelectionSpec()).axial_m == pytest.approx(0.030)  # type: ignore[union-attr]
+
+
+# -- hil detect --------------------------------------------------------------------------------
+
+
+def _write_frames(path: Path, dtype: type = np.int16, samples: int = 900, t0: bool = True) -> list[tuple[float, float]]:
+    frames, truth = _fixed_frames()
+    data = np.stack([f.samples[:samples] for f in frames]).astype(dtype)
+    fields: dict[str, object] = {"channel_data": data, "fs_hz": frames[0].fs_hz,
+                                 "sound_speed_m_s": np.full(len(frames), 1540.0), "element_pitch_m": 0.3e-3}
+    if t0:
+        fields["t0_s"] = 0.0
+    np.savez(path, **fields)  # type: ignore[arg-type]
+    return truth
+
+
+@pytest.mark.parametrize("dtype", [np.int16, np.float32])
+def test_hil_detect_round_trips(tmp_path: Path, dtype: type) -> None:
+    truth = _write_frames(tmp_path / "frames.npz", dtype, t0=dtype is np.int16)
+    out = tmp_path / "det.jsonl"
+    result = runner.invoke(app, ["detect", str(tmp_path / "frames.npz"), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [line["frame"] for line in lines] == [0, 1, 2]
+    for line, (x, z) in zip(lines, truth, strict=True):
+        for d in line["detections"]:
+            assert set(d) == {"label", "lateral_mm", "axial_mm", "score", "amplitude"}
+            assert d["label"] in ("source", "artifact") and 0 <= d["score"] <= 1
+        tip = line["tip"]
+        assert set(tip) == {"lateral_mm", "axial_mm", "score", "amplitude"}
+        assert math.hypot(tip["lateral_mm"] - 1e3 * x, tip["axial_mm"] - 1e3 * z) < 1.0
+
+
+def test_hil_detect_rejects_bad_files(tmp_path: Path) -> None:
+    (tmp_path / "text.npz").write_text("not an archive")
+    np.savez(tmp_path / "nopitch.npz", channel_data=np.zeros((1, 64, 64), np.int16), fs_hz=1e7, sound_speed_m_s=1540.0)
+    np.savez(tmp_path / "dtype.npz", channel_data=np.zeros((1, 64, 64), np.int32), fs_hz=1e7, sound_speed_m_s=1540.0,
+             element_pitch_m=3e-4)
+    np.savez(tmp_path / "speed.npz", channel_data=np.zeros((2, 64, 64), np.int16), fs_hz=1e7,
+             sound_speed_m_s=np.array([1540.0, 1540.0, 1540.0]), element_pitch_m=3e-4)
+    np.savez(tmp_path / "chans.npz", channel_data=np.zeros((1, 64, 32), np.int16), fs_hz=1e7, sound_speed_m_s=1540.0,
+             element_pitch_m=3e-4)
+    cases = {"text.npz": "not an .npz", "nopitch.npz": "element_pitch_m", "dtype.npz": "int16 or float32",
+             "speed.npz": "sound_speed_m_s", "chans.npz": "channels", "missing.npz": "not found"}
+    for name, needle in cases.items():
+        result = runner.invoke(app, ["detect", str(tmp_path / name), "--out", str(tmp_path / "o.jsonl")])
+        assert result.exit_code == 2, (name, result.output)
+        assert needle in " ".join(result.output.split()), (name, result.output)
+    result = runner.invoke(app, ["detect", str(tmp_path / "chans.npz"), "--out", str(tmp_path / "o.jsonl"),
+                                 "--detector", "nope"])
+    assert result.exit_code == 2 and "unknown detector" in result.output
+
+
+def test_dataset_train_evaluate_commands(tmp_path: Path) -> None:
+    result = runner.invoke(app, ["dataset", "--out", str(tmp_path / "d"), "--frames", "6", "--variant", "nope"])
+    assert result.exit_code == 2 and "variant" in result.output
+    result = runner.invoke(app, ["dataset", "--out", str(tmp_path / "d"), "--frames", "6", "--seed", "2"])
+    assert result.exit_code == 0, result.output
+    assert load_manifest(tmp_path / "d")["frames"] == 6
+    result = runner.invoke(app, ["train", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "m.pt")])
+    assert result.exit_code == 2 and "manifest" in result.output
+    out = tmp_path / "eval.json"
+    result = runner.invoke(app, ["evaluate", "--data", str(tmp_path / "d"), "--detectors", "amplitude_aware",
+                                 "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    figures = json.loads(out.read_text())["detectors"]["amplitude_aware"]
+    assert figures["sources_inside"] + figures["sources_outside"] == 6
+    assert 0 <= figures["source_recall"] <= 1 and 0 <= figures["artifact_chosen_as_tip_rate"] <= 1
+    result = runner.invoke(app, ["evaluate", "--detectors", "nope", "--frames", "2"])
+    assert result.exit_code == 2 and "unknown detector" in result.output
