@@ -101,11 +101,12 @@ def bench_protocol(protocol_path: Path, realtime: bool, cycles: int | None = Non
         "dropped_frames": result.stats.dropped_frames,
         "frames_without_pulse": result.stats.frames_without_pulse,
         "detect_ms_median": result.report.get("detect_ms_median"),
+        "rerun_write_s": result.report.get("rerun_write_s"),
     }
 
 
 def run_benchmarks(n_frames: int, protocol_path: Path, realtime: bool = False, skip_run: bool = False,
-                   soak_minutes: float = 0.0, console: Console | None = None) -> dict[str, Any]:
+                   soak_minutes: float = 0.0, rerun: bool = False, console: Console | None = None) -> dict[str, Any]:
     console = console or Console()
     figures: dict[str, Any] = {}
     figures["render_frames_per_s"] = round(bench_render(n_frames), 1)
@@ -115,6 +116,8 @@ def run_benchmarks(n_frames: int, protocol_path: Path, realtime: bool = False, s
         figures["protocol_fast"] = bench_protocol(protocol_path, realtime=False)
         if realtime:
             figures["protocol_realtime"] = bench_protocol(protocol_path, realtime=True, sample_memory_s=1.0)
+    if rerun:
+        figures["rerun"] = bench_rerun(protocol_path)
     if soak_minutes > 0:
         protocol = load_protocol(protocol_path)
         cycle_s = 2 * (protocol.sweep.length_mm / protocol.sweep.speed_mm_s + protocol.sweep.speed_mm_s
@@ -126,6 +129,14 @@ def run_benchmarks(n_frames: int, protocol_path: Path, realtime: bool = False, s
     table.add_row("forward model, batched", f"{figures['render_batch_frames_per_s']:.0f} frames/s")
     das = figures["das_detect"]
     table.add_row("delay-and-sum detector", f"{das['median_ms']:.2f} ms/frame median, {das['p95_ms']:.2f} p95")
+    fast = figures.get("protocol_fast")
+    if fast and fast.get("rerun_write_s") is not None:
+        table.add_row("writing the .rrd after the fast run",
+                      f"{fast['rerun_write_s']:.2f} s, {100 * fast['rerun_write_s'] / fast['wall_s']:.1f} % of the run")
+    if "rerun" in figures:
+        r = figures["rerun"]
+        table.add_row("the .rrd, timed apart", f"{r['rrd_write_s']} s + {r['rerun_import_s']} s import for a "
+                      f"{r['run_wall_s_without_rrd']} s run: {100 * r['fraction_of_run']:.1f} %")
     runs = (("protocol_fast", "whole protocol, fast sim"), ("protocol_realtime", "whole protocol, --realtime"),
             ("soak_realtime", "soak, --realtime"))
     for key, label in runs:

@@ -120,13 +120,14 @@ def bench(
     realtime: Annotated[bool, typer.Option("--realtime", help="also run the protocol paced to the wall clock")] = False,
     skip_run: Annotated[bool, typer.Option("--skip-run", help="only the component figures")] = False,
     soak_minutes: Annotated[float, typer.Option(help="also soak: this many minutes of --realtime sweeps")] = 0.0,
+    rerun: Annotated[bool, typer.Option("--rerun", help="also time the .rrd writing apart from a run")] = False,
     json_out: Annotated[Path | None, typer.Option("--json", help="write the figures as JSON")] = None,
 ) -> None:
     """Measure the forward model, the detector and a whole simulated protocol run."""
     from hil.bench import run_benchmarks
 
     figures = run_benchmarks(frames, protocol_path, realtime=realtime, skip_run=skip_run,
-                             soak_minutes=soak_minutes, console=console)
+                             soak_minutes=soak_minutes, rerun=rerun, console=console)
     if json_out:
         json_out.write_text(json.dumps(figures, indent=2) + "\n")
 

@@ -144,8 +144,10 @@ class WorkspaceBox(_Model):
 
 
 class RobotLimits(_Model):
+    """The rig's own limits; the ceilings are the UR5e driver's (1 m/s, 1.5 m/s^2), which refuses more."""
+
     max_speed_mm_s: float = Field(250.0, gt=0, le=1000, description="tool speed limit")
-    max_accel_mm_s2: float = Field(1500.0, gt=0, le=5000, description="tool acceleration limit")
+    max_accel_mm_s2: float = Field(1500.0, gt=0, le=1500, description="tool acceleration limit")
 
 
 class LaserLimits(_Model):

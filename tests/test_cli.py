@@ -72,6 +72,22 @@ def test_speed_over_the_rig_limit_is_refused(tmp_path, no_devices):
     assert "exceeds the rig's max_speed_mm_s" in " ".join(result.output.split())
 
 
+def test_acceleration_over_the_rig_limit_is_refused(tmp_path, no_devices):
+    result = runner.invoke(app, ["run", str(_protocol(tmp_path, accel_mm_s2=2000)), "--out", str(tmp_path / "o")])
+    assert result.exit_code == 2
+    assert "sweep.accel_mm_s2 = 2000.0 exceeds the rig's max_accel_mm_s2" in " ".join(result.output.split())
+
+
+def test_laser_setting_outside_the_rig_range_is_refused(tmp_path, no_devices):
+    data = yaml.safe_load(PROTOCOL.read_text())
+    data["laser"]["wavelength_nm"] = 1064
+    path = tmp_path / "p.yaml"
+    path.write_text(yaml.safe_dump(data))
+    result = runner.invoke(app, ["run", str(path), "--out", str(tmp_path / "o")])
+    assert result.exit_code == 2
+    assert "laser.wavelength_nm = 1064.0 is outside the rig's 690.0..950.0 nm" in " ".join(result.output.split())
+
+
 def test_unknown_detector_is_refused(tmp_path, no_devices):
     data = yaml.safe_load(PROTOCOL.read_text())
     data["tracking"]["detector"] = "magic"
