@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import statistics
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,7 @@ from rich.console import Console
 from rich.table import Table
 
 from drivers.interfaces import ChannelFrame
+from hil.acquisition import FrameRecord
 from hil.config import load_protocol, load_rig
 from hil.session import RunRequest, execute_run, prepare_run
 from hil.tracking.registry import make_detector
@@ -55,41 +55,34 @@ def _rss_mb() -> float:
 
 
 def bench_protocol(protocol_path: Path, realtime: bool, cycles: int | None = None,
-                   sample_memory_s: float = 0.0) -> dict[str, Any]:
+                   sample_memory_frames: int = 0) -> dict[str, Any]:
     protocol = load_protocol(protocol_path)
     if cycles is not None:
         protocol = protocol.model_copy(update={"sweep": protocol.sweep.model_copy(update={"cycles": cycles})})
-    memory: list[tuple[float, float]] = []
-    stop = threading.Event()
+    memory: list[float] = []       # resident MB, every `sample_memory_frames` frames while acquiring
 
-    def sample() -> None:
-        t0 = time.monotonic()
-        while not stop.wait(sample_memory_s):
-            memory.append((time.monotonic() - t0, _rss_mb()))
+    def sample(record: FrameRecord) -> None:
+        if sample_memory_frames and record.frame.frame_counter % sample_memory_frames == 0:
+            memory.append(_rss_mb())
 
-    sampler = threading.Thread(target=sample, daemon=True) if sample_memory_s > 0 else None
     with tempfile.TemporaryDirectory() as tmp:
         req = RunRequest(protocol_path, protocol, DEFAULT_RIG, load_rig(DEFAULT_RIG), None, Path(tmp) / "run", 0,
                          realtime)
-        prepared = prepare_run(req)
-        if sampler:
-            sampler.start()
-        try:
-            result = execute_run(prepared)
-        finally:
-            stop.set()
+        result = execute_run(prepare_run(req), listeners=[sample])
     latency = sorted(result.stats.latency_ms)
     figures: dict[str, Any] = {}
     if latency:
         figures["latency_ms_median"] = round(statistics.median(latency), 2)
         figures["latency_ms_p99"] = round(latency[int(0.99 * (len(latency) - 1))], 2)
-    if memory:
-        n = max(1, len(memory) // 10)
-        first, last = [m for _, m in memory[:n]], [m for _, m in memory[-n:]]
-        figures["rss_mb_first_tenth"] = round(statistics.mean(first), 1)
+    if len(memory) >= 4:
+        # from the second tenth on: the first frames build the detector's tables and fill buffers
+        first, last = memory[len(memory) // 10: len(memory) // 5 + 1], memory[-max(1, len(memory) // 10):]
+        figures["rss_mb_early"] = round(statistics.mean(first), 1)
         figures["rss_mb_last_tenth"] = round(statistics.mean(last), 1)
-        growth = figures["rss_mb_last_tenth"] / figures["rss_mb_first_tenth"] - 1
+        figures["rss_mb_max"] = round(max(memory), 1)
+        growth = figures["rss_mb_last_tenth"] / figures["rss_mb_early"] - 1
         figures["rss_growth_percent"] = round(100 * growth, 1)
+        figures["rss_samples"] = len(memory)
     return figures | {
         "outcome": result.cause or "complete",
         "wall_s": round(result.wall_s, 2),
@@ -115,7 +108,7 @@ def run_benchmarks(n_frames: int, protocol_path: Path, realtime: bool = False, s
     if not skip_run:
         figures["protocol_fast"] = bench_protocol(protocol_path, realtime=False)
         if realtime:
-            figures["protocol_realtime"] = bench_protocol(protocol_path, realtime=True, sample_memory_s=1.0)
+            figures["protocol_realtime"] = bench_protocol(protocol_path, realtime=True, sample_memory_frames=10)
     if rerun:
         figures["rerun"] = bench_rerun(protocol_path)
     if soak_minutes > 0:
@@ -123,7 +116,7 @@ def run_benchmarks(n_frames: int, protocol_path: Path, realtime: bool = False, s
         cycle_s = 2 * (protocol.sweep.length_mm / protocol.sweep.speed_mm_s + protocol.sweep.speed_mm_s
                        / protocol.sweep.accel_mm_s2)
         cycles = max(1, round(soak_minutes * 60 / cycle_s))
-        figures["soak_realtime"] = bench_protocol(protocol_path, realtime=True, cycles=cycles, sample_memory_s=5.0)
+        figures["soak_realtime"] = bench_protocol(protocol_path, realtime=True, cycles=cycles, sample_memory_frames=50)
     table = Table(title="hil bench", show_header=False)
     table.add_row("forward model (64 x 1024, one thread)", f"{figures['render_frames_per_s']:.0f} frames/s")
     table.add_row("forward model, batched", f"{figures['render_batch_frames_per_s']:.0f} frames/s")
@@ -147,7 +140,7 @@ def run_benchmarks(n_frames: int, protocol_path: Path, realtime: bool = False, s
                           f"{f['dropped_frames']} dropped, {f['outcome']}"
                           + (f"; latency median {f['latency_ms_median']} ms, p99 {f['latency_ms_p99']} ms"
                              if "latency_ms_p99" in f else "")
-                          + (f"; memory {f['rss_mb_first_tenth']} -> {f['rss_mb_last_tenth']} MB "
+                          + (f"; memory {f['rss_mb_early']} -> {f['rss_mb_last_tenth']} MB "
                              f"({f['rss_growth_percent']:+.1f} %)" if "rss_growth_percent" in f else ""))
     console.print(table)
     return figures

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,6 +18,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from hil import __version__
+from hil.acquisition import FrameListener
 from hil.calibration_file import ProbeCalibration, load_calibration, nominal_calibration
 from hil.checksums import sha256_file
 from hil.config import ConfigError, Protocol, Rig
@@ -81,7 +82,9 @@ def prepare_run(req: RunRequest) -> PreparedRun:
     return PreparedRun(req, calibration, detector, seed)
 
 
-def execute_run(prep: PreparedRun, console: Console | None = None) -> RunResult:
+def execute_run(prep: PreparedRun, console: Console | None = None,
+                listeners: Sequence[FrameListener] = ()) -> RunResult:
+    """Run, then score; `listeners` see every frame as it is recorded (live views, benchmarks)."""
     req = prep.request
     req.out_dir.mkdir(parents=True, exist_ok=True)
     mcap_path = req.out_dir / "recording.mcap"
@@ -105,6 +108,7 @@ def execute_run(prep: PreparedRun, console: Console | None = None) -> RunResult:
             from hil.recording.previews import preview_listener
 
             runner.acq.listeners.append(preview_listener(recorder, runner.acq.clock.now_ns))
+        runner.acq.listeners.extend(listeners)
         live = None
         if req.viewer:  # -- live stream to a Rerun viewer (hil/rerun_log.py) --
             from hil.rerun_log import live_listener
