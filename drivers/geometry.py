@@ -69,6 +69,16 @@ def quaternion_xyzw_from_rotation(rotation: FloatArray) -> tuple[float, float, f
     return (float(x), float(y), float(z), float(w))
 
 
+def rotation_from_quaternion_xyzw(x: float, y: float, z: float, w: float) -> FloatArray:
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ], dtype=np.float64)
+
+
 def rotation_vector_from_rotation(rotation: FloatArray) -> tuple[float, float, float]:
     x, y, z, w = quaternion_xyzw_from_rotation(rotation)
     s = math.sqrt(x * x + y * y + z * z)
@@ -98,6 +108,15 @@ class RigidTransform:
     @staticmethod
     def from_rotation_vector(translation_m: Sequence[float], rotvec: Sequence[float]) -> RigidTransform:
         return RigidTransform(rotation_from_rotation_vector(rotvec), np.asarray(translation_m, dtype=np.float64))
+
+    @staticmethod
+    def from_ros(translation: object, rotation: object) -> RigidTransform:
+        """From a ROS `geometry_msgs/Transform`'s translation (x, y, z) and rotation quaternion."""
+        t, q = translation, rotation
+        return RigidTransform(
+            rotation_from_quaternion_xyzw(q.x, q.y, q.z, q.w),  # type: ignore[attr-defined]
+            np.array([t.x, t.y, t.z], dtype=np.float64),  # type: ignore[attr-defined]
+        )
 
     @staticmethod
     def from_matrix(matrix: npt.ArrayLike) -> RigidTransform:

@@ -230,7 +230,7 @@ def read_recording(mcap_path: Path) -> RecordingData:
                 for tr in msg.transforms:
                     if (tr.header.frame_id, tr.child_frame_id) == ("base", "probe"):
                         v, q = tr.transform.translation, tr.transform.rotation
-                        probe = RigidTransform(_quat_to_rot(q.x, q.y, q.z, q.w), np.array([v.x, v.y, v.z]))
+                        probe = RigidTransform.from_ros(v, q)
             elif topic == "/sim/truth":
                 truth.append((_stamp(msg.header), msg.point.x, msg.point.y, msg.point.z))
             elif topic == "/events":
@@ -252,12 +252,6 @@ def read_recording(mcap_path: Path) -> RecordingData:
         truth_m=np.asarray([t[1:] for t in truth], dtype=np.float64).reshape(-1, 3),
         events=sorted(events),
     )
-
-
-def _quat_to_rot(x: float, y: float, z: float, w: float) -> Float:
-    from hil.scoring import _quat_to_rot as rot
-
-    return rot(x, y, z, w)
 
 
 # ---------------------------------------------------------------------------------------------

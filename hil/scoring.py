@@ -65,7 +65,7 @@ def read_run(path: Path) -> RecordedRun:
             for tr in msg.transforms:
                 if (tr.header.frame_id, tr.child_frame_id) == ("base", "probe"):
                     v, q = tr.transform.translation, tr.transform.rotation
-                    probe = RigidTransform(_quat_to_rot(q.x, q.y, q.z, q.w), np.array([v.x, v.y, v.z]))
+                    probe = RigidTransform.from_ros(v, q)
         elif topic == "/tracking/tip":
             tips.append((_stamp_ns(msg.header), bool(msg.detected), bool(msg.valid), float(msg.lateral_m),
                          float(msg.axial_m), float(msg.score), str(msg.detector)))
@@ -93,15 +93,6 @@ def read_run(path: Path) -> RecordedRun:
         n_frames=n_frames,
     )
 
-
-def _quat_to_rot(x: float, y: float, z: float, w: float) -> FloatArray:
-    n = np.sqrt(x * x + y * y + z * z + w * w)
-    x, y, z, w = x / n, y / n, z / n, w / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
 
 
 def nearest_index(t_ref: npt.NDArray[np.int64], t: npt.NDArray[np.int64]) -> npt.NDArray[np.intp]:
