@@ -8,17 +8,14 @@ the recording, and writes the JSON file that `hil run --calibration` reads.
 
 from __future__ import annotations
 
-import contextlib
 import datetime as dt
 import json
 import time
-from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from calibration.procedure import CalibrationProcedure, CalibrationResult, CalibrationSpec, preflight_calibration
 from calibration.spatial import pose_difference
@@ -28,6 +25,7 @@ from hil.acquisition import RunContext, RunStats
 from hil.calibration_file import nominal_calibration
 from hil.config import ConfigError, Protocol, Rig
 from hil.plan import PreflightError
+from hil.progress import progress_bar
 from hil.recording.writer import Recorder
 from hil.rig import build_devices
 from hil.tracking.detection import Detector
@@ -107,7 +105,11 @@ def execute_calibration(prep: PreparedCalibration, console: Console | None = Non
     )
     tracker = Tracker(prep.detector, req.protocol.tracking)
     data: dict[str, Any] | None = None
-    with _progress_bar(console) as progress:
+    with progress_bar(console, "calibrating") as bar:
+        def progress(stage: str, done: float) -> None:
+            if bar is not None:
+                bar(done, stage)
+
         procedure = CalibrationProcedure(req.protocol, req.rig, devices, tracker, recorder, context, prep.spec,
                                          progress=progress)
         try:
@@ -189,19 +191,3 @@ def calibration_data(result: CalibrationResult, req: CalibrationRequest, prep: P
             "lag_ms": round(lag_ms - rig.sim.scanner_lag_ms, 4),
         }
     return data
-
-
-@contextlib.contextmanager
-def _progress_bar(console: Console | None) -> Iterator[Callable[[str, float], None] | None]:
-    if console is None:
-        yield None
-        return
-    columns = (TextColumn("[bold]calibrating"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-               TextColumn("{task.fields[info]}"), TimeElapsedColumn())
-    with Progress(*columns, console=console, transient=True) as bar:
-        task = bar.add_task("calibrate", total=1.0, info="")
-
-        def update(stage: str, done: float) -> None:
-            bar.update(task, completed=done, info=stage)
-
-        yield update

@@ -7,15 +7,13 @@ the planned path, the output folder), so bad input exits 2 before anything conne
 
 from __future__ import annotations
 
-import contextlib
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from hil import __version__
 from hil.acquisition import FrameListener
@@ -23,6 +21,7 @@ from hil.calibration_file import ProbeCalibration, load_calibration, nominal_cal
 from hil.checksums import sha256_file
 from hil.config import ConfigError, Protocol, Rig
 from hil.plan import PreflightError, plan_sweep, preflight
+from hil.progress import progress_bar
 from hil.recording.writer import Recorder
 from hil.rig import build_devices
 from hil.runner import RunContext, Runner, RunStats
@@ -99,7 +98,11 @@ def execute_run(prep: PreparedRun, console: Console | None = None,
         model_checksum=getattr(prep.detector, "checksum", ""), calibration=prep.calibration.metadata(),
     )
     tracker = Tracker(prep.detector, req.protocol.tracking)
-    with _progress_bar(console) as progress:
+    with progress_bar(console, "sweeping") as bar:
+        def progress(stats: RunStats, done: float) -> None:
+            if bar is not None:
+                bar(done, f"{stats.frames} frames, {stats.valid} valid")
+
         runner = Runner(req.protocol, req.rig, devices, tracker, recorder, prep.calibration.probe_in_base, context,
                         progress=progress)
         if prep.calibration.source == "nominal":
@@ -140,22 +143,6 @@ def execute_run(prep: PreparedRun, console: Console | None = None,
     # -- end of the Rerun recording --
     write_report(req.out_dir / "report.json", report)
     return RunResult(req.out_dir, cause, report, runner.stats, time.perf_counter() - wall0)
-
-
-@contextlib.contextmanager
-def _progress_bar(console: Console | None) -> Iterator[Callable[[RunStats, float], None] | None]:
-    if console is None:
-        yield None
-        return
-    columns = (TextColumn("[bold]sweeping"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-               TextColumn("{task.fields[info]}"), TimeElapsedColumn())
-    with Progress(*columns, console=console, transient=True) as bar:
-        task = bar.add_task("sweep", total=1.0, info="")
-
-        def update(stats: RunStats, done: float) -> None:
-            bar.update(task, completed=done, info=f"{stats.frames} frames, {stats.valid} valid")
-
-        yield update
 
 
 def _median_ms(values: list[float]) -> float | None:
