@@ -99,12 +99,17 @@ def bench_protocol(protocol_path: Path, realtime: bool, cycles: int | None = Non
 
 
 def run_benchmarks(n_frames: int, protocol_path: Path, realtime: bool = False, skip_run: bool = False,
-                   soak_minutes: float = 0.0, rerun: bool = False, console: Console | None = None) -> dict[str, Any]:
+                   soak_minutes: float = 0.0, rerun: bool = False, inference: bool = False,
+                   console: Console | None = None) -> dict[str, Any]:
     console = console or Console()
     figures: dict[str, Any] = {}
     figures["render_frames_per_s"] = round(bench_render(n_frames), 1)
     figures["render_batch_frames_per_s"] = round(bench_render(n_frames, batch=True), 1)
     figures["das_detect"] = {k: round(v, 3) for k, v in bench_detector("das", min(n_frames, 300)).items()}
+    if inference:
+        from hil.tracking.learned.detector import bench_inference
+
+        figures["inference"] = bench_inference(("amplitude_aware", "das"), n_frames=min(n_frames, 200))
     if not skip_run:
         figures["protocol_fast"] = bench_protocol(protocol_path, realtime=False)
         if realtime:
@@ -122,6 +127,10 @@ def run_benchmarks(n_frames: int, protocol_path: Path, realtime: bool = False, s
     table.add_row("forward model, batched", f"{figures['render_batch_frames_per_s']:.0f} frames/s")
     das = figures["das_detect"]
     table.add_row("delay-and-sum detector", f"{das['median_ms']:.2f} ms/frame median, {das['p95_ms']:.2f} p95")
+    for name, row in figures.get("inference", {}).items():
+        extra = f"; the network alone {row['network_median_ms']:.2f} ms" if "network_median_ms" in row else ""
+        table.add_row(f"{name}, Table I frames (sound speed varies)",
+                      f"{row['median_ms']:.2f} ms/frame median, {row['p95_ms']:.2f} p95{extra}")
     fast = figures.get("protocol_fast")
     if fast and fast.get("rerun_write_s") is not None:
         table.add_row("writing the .rrd after the fast run",

@@ -121,13 +121,15 @@ def bench(
     skip_run: Annotated[bool, typer.Option("--skip-run", help="only the component figures")] = False,
     soak_minutes: Annotated[float, typer.Option(help="also soak: this many minutes of --realtime sweeps")] = 0.0,
     rerun: Annotated[bool, typer.Option("--rerun", help="also time the .rrd writing apart from a run")] = False,
+    inference: Annotated[bool, typer.Option("--inference", help="also time the learned detector beside "
+                                            "delay-and-sum on Table I frames (batch 1, 2 torch threads)")] = False,
     json_out: Annotated[Path | None, typer.Option("--json", help="write the figures as JSON")] = None,
 ) -> None:
     """Measure the forward model, the detector and a whole simulated protocol run."""
     from hil.bench import run_benchmarks
 
     figures = run_benchmarks(frames, protocol_path, realtime=realtime, skip_run=skip_run,
-                             soak_minutes=soak_minutes, rerun=rerun, console=console)
+                             soak_minutes=soak_minutes, rerun=rerun, inference=inference, console=console)
     if json_out:
         json_out.write_text(json.dumps(figures, indent=2) + "\n")
 
@@ -251,13 +253,14 @@ def train(
     max_frames: Annotated[int | None, typer.Option(help="use only the first N frames")] = None,
     threads: Annotated[int, typer.Option(help="torch CPU threads")] = 2,
     checkpoint_every: Annotated[int, typer.Option(help="also write OUT.partial.pt every N steps")] = 0,
-    calibrate_frames: Annotated[int, typer.Option(help="held-out frames for the score calibration (0: none)")] = 2000,
+    head_frames: Annotated[int, typer.Option(help="held-out frames the waveform head is fitted on (0: none)")] = 8000,
+    init: Annotated[Path | None, typer.Option(help="fine-tune: start from this weights file's network")] = None,
 ) -> None:
-    """Train the learned detector (CUDA when available; DDP when launched by torchrun)."""
+    """Train the learned detector (CUDA when available; DDP when launched by torchrun), then its waveform head."""
     from hil.tracking.learned.commands import train_command
 
     train_command(data, out, seed, epochs, batch_size, lr, max_frames, threads, checkpoint_every, console,
-                  _bad_input, calibrate_frames)
+                  _bad_input, head_frames, init)
 
 
 @app.command()

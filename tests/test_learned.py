@@ -15,6 +15,7 @@ from typer.testing import CliRunner
 from drivers.interfaces import ChannelFrame
 from hil.cli import app
 from hil.config import SelectionSpec
+from hil.tracking.coherent import REFLECTION_SHIFTS_M, baseband, matched_band, refine_apex, reflection_coherence
 from hil.tracking.detection import Detection
 from hil.tracking.learned.dataset import (
     CLASS_ARTIFACT,
@@ -27,9 +28,10 @@ from hil.tracking.learned.dataset import (
 from hil.tracking.learned.detector import MODELS_DIR, LearnedDetector, ProximalRule
 from hil.tracking.learned.model import ModelConfig, decode, encode_targets, prepare_samples
 from hil.tracking.learned.train import TrainConfig, train
+from hil.tracking.learned.waveforms import FEATURES, WaveformHead, fit_head, locate_waveforms
 from hil.tracking.registry import DETECTORS
 from hil.tracking.selection import select_tip
-from sim_backends.acoustics import ProbeGeometry, Sphere, render_frame
+from sim_backends.acoustics import ProbeGeometry, ReflectionArtifact, Sphere, render_frame
 
 runner = CliRunner()
 SHIPPED = MODELS_DIR / "amplitude_aware.pt"
@@ -136,7 +138,7 @@ def test_shipped_model_checksum_matches() -> None:
 
 def _fixed_frames() -> tuple[list[ChannelFrame], list[tuple[float, float]]]:
     g = ProbeGeometry()
-    truth = [(2.0e-3, 40e-3), (-5.0e-3, 30e-3), (0.0, 70e-3)]
+    truth = [(2.0e-3, 40e-3), (-5.0e-3, 30e-3), (0.0, 70e-3), (25e-3, 45e-3), (-14e-3, 40e-3)]
     frames = []
     for k, (x, z) in enumerate(truth):
         samples = render_frame(g, [Sphere(x, z, 1.5e-3, 1.0)], 1540.0, 0.0, np.random.default_rng(100 + k))
@@ -152,7 +154,7 @@ def test_detections_on_fixed_frames_are_stable_and_on_the_tip() -> None:
         assert first == second
         tip = select_tip(first, SelectionSpec())
         assert tip is not None and tip.score > 0.5
-        assert abs(tip.lateral_m - x) < 1.0e-3 and abs(tip.axial_m - z) < 0.5e-3
+        assert abs(tip.lateral_m - x) < 0.3e-3 and abs(tip.axial_m - z) < 0.3e-3
 
 
 def test_proximal_rule_reports_the_shallowest_waveform() -> None:
@@ -190,7 +192,7 @@ def test_hil_detect_round_trips(tmp_path: Path, dtype: type) -> None:
     result = runner.invoke(app, ["detect", str(tmp_path / "frames.npz"), "--out", str(out)])
     assert result.exit_code == 0, result.output
     lines = [json.loads(line) for line in out.read_text().splitlines()]
-    assert [line["frame"] for line in lines] == [0, 1, 2]
+    assert [line["frame"] for line in lines] == list(range(len(truth)))
     for line, (x, z) in zip(lines, truth, strict=True):
         for d in line["detections"]:
             assert set(d) == {"label", "lateral_mm", "axial_mm", "score", "amplitude"}
@@ -237,3 +239,68 @@ def test_dataset_train_evaluate_commands(tmp_path: Path) -> None:
     assert 0 <= figures["source_recall"] <= 1 and 0 <= figures["artifact_chosen_as_tip_rate"] <= 1
     result = runner.invoke(app, ["evaluate", "--detectors", "nope", "--frames", "2"])
     assert result.exit_code == 2 and "unknown detector" in result.output
+
+
+# -- the second stage: placement by the beamformer, classification by the head ----------------
+
+
+def _frame(absorbers: list[Sphere | ReflectionArtifact], snr_db: float | None = 0.0, seed: int = 5) -> ChannelFrame:
+    g = ProbeGeometry()
+    samples = render_frame(g, absorbers, 1540.0, snr_db, np.random.default_rng(seed))
+    return ChannelFrame(samples, g.fs_hz, 1540.0, g.pitch_m, 0.0, 0, 0, 0)
+
+
+def test_refine_apex_finds_an_apex_beyond_the_edge_from_its_arrival_time() -> None:
+    x, z = 30e-3, 40e-3
+    frame = _frame([Sphere(x, z, 1.5e-3, 1.0)])
+    band = matched_band(frame.n_samples, frame.fs_hz, 2.7e6, 0.74)
+    iq = baseband(frame, band)
+    edge = 31.5 * frame.element_pitch_m
+    t_first = math.hypot(x - edge, z) / 1540.0
+    # the angle 20 mm wrong along the circle, as the network reads an apex far outside: found anyway
+    apex = refine_apex(iq, frame, band, 50e-3, 21e-3, t_first)
+    assert math.hypot(apex.lateral_m - x, apex.axial_m - z) < 0.3e-3 and apex.coherence > 0.9
+    # told a wrong time (5 mm of path), the search stays on the wrong circle: the time is what it trusts
+    wrong = refine_apex(iq, frame, band, 50e-3, 21e-3, t_first + 5e-3 / 1540.0)
+    assert math.hypot(wrong.lateral_m - x, wrong.axial_m - z) > 1e-3
+
+
+def test_reflection_coherence_reads_the_delay_of_an_artifact() -> None:
+    tip = Sphere(0.0, 35e-3, 1.5e-3, 1.0)
+    art = ReflectionArtifact.from_reflector(tip, 2e-3, 30e-3, 1.0)      # shift 5.4 mm
+    for absorber, expected in ((tip, 0.0), (art, art.shift_m)):
+        frame = _frame([absorber], snr_db=None)
+        band = matched_band(frame.n_samples, frame.fs_hz, 2.7e6, 0.74)
+        lateral, axial = absorber.label_m
+        coh = reflection_coherence(baseband(frame, band), frame, band, lateral, axial)
+        best = REFLECTION_SHIFTS_M[int(np.argmax(coh))]
+        nearest = min(REFLECTION_SHIFTS_M, key=lambda s: abs(s - expected))
+        assert best == nearest, (coh, expected)
+
+
+def test_locate_waveforms_merges_the_networks_ridge_into_one_waveform() -> None:
+    det = LearnedDetector(SHIPPED)
+    x, z = -45e-3, 50e-3
+    frame = _frame([Sphere(x, z, 1.5e-3, 1.0)], snr_db=2.0)
+    peaks = det.peaks(frame)
+    waves = locate_waveforms(frame, peaks)
+    focused = [w for w in waves if w.apex.coherence > 0.8]
+    assert len(focused) == 1 and sum(w.peaks for w in waves) <= len(peaks)
+    assert math.hypot(focused[0].apex.lateral_m - x, focused[0].apex.axial_m - z) < 0.5e-3
+
+
+def test_waveform_head_refuses_other_features() -> None:
+    with pytest.raises(ValueError, match="features"):
+        WaveformHead({"features": ["coherence"], "mean": [0.0], "std": [1.0], "hidden": 4, "members": []})
+
+
+def test_fit_head_stores_a_head_the_detector_loads(tmp_path: Path) -> None:
+    weights = tmp_path / "m.pt"
+    weights.write_bytes(SHIPPED.read_bytes())
+    summary = fit_head(weights, n_frames=40, steps=30, n_members=2)
+    sidecar = weights.with_name("m.pt.sha256")
+    assert sidecar.read_text().split()[0] == summary["sha256"] == hashlib.sha256(weights.read_bytes()).hexdigest()
+    det = LearnedDetector(weights)
+    assert det.head is not None and det.head.state["features"] == list(FEATURES) and len(det.head.members) == 2
+    dets = det.detect(_fixed_frames()[0][0])
+    assert all(0.0 <= d.score <= 1.0 and d.label in ("source", "artifact") for d in dets)

@@ -39,16 +39,15 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-import scipy.fft
 import scipy.sparse
 
 from drivers.interfaces import ChannelFrame
 from hil.tracking.amplitude import DEFAULT_CENTRE_FREQUENCY_HZ, signal_amplitude
+from hil.tracking.coherent import Band, CoherentPatch, baseband, centroid, matched_band, patch
 from hil.tracking.detection import Detection
 
 __all__ = ["DasConfig", "DasImage", "DelayAndSumDetector", "bench"]
 
-_PHASE_TABLE_SIZE = 4096            # carrier phase lookup: 0.09 degree steps
 
 
 @dataclass(frozen=True)
@@ -125,8 +124,7 @@ class _Tables:
     # (pixels, samples * channels): at each element's nearest sample, the carrier phase of the
     # exact delay
     coarse: scipy.sparse.csr_matrix
-    band: npt.NDArray[np.complex64]            # matched band-pass over the rfft bins, times 2
-    carrier_bin: int                           # the spectrum is shifted down by this many bins
+    band: Band                                 # matched band-pass and the demodulating carrier bin
 
 
 class DelayAndSumDetector:
@@ -139,8 +137,6 @@ class DelayAndSumDetector:
         self._cache_size = cache_size            # a coarse table is about 30 MB
         self._tables: OrderedDict[_Acquisition, _Tables] = OrderedDict()
         self._lock = threading.Lock()
-        angle = 2 * np.pi * np.arange(_PHASE_TABLE_SIZE) / _PHASE_TABLE_SIZE
-        self._phase = np.exp(1j * angle).astype(np.complex64)
 
     # -- tables ------------------------------------------------------------------------------
 
@@ -163,8 +159,8 @@ class DelayAndSumDetector:
         dx, dz = cfg.coarse_step_m
         lateral = x0 + dx * np.arange(math.floor((x1 - x0) / dx + 1e-9) + 1, dtype=np.float64)
         axial = z0 + dz * np.arange(math.floor((z1 - z0) / dz + 1e-9) + 1, dtype=np.float64)
-        m = acq.n_samples // 2 + 1
-        carrier_bin = min(round(cfg.centre_frequency_hz * acq.n_samples / acq.fs_hz), m - 1)
+        band = matched_band(acq.n_samples, acq.fs_hz, cfg.centre_frequency_hz, cfg.fractional_bandwidth)
+        carrier_bin = band.carrier_bin
         xe = acq.element_lateral_m
         cols, vals = [], []
         counts = np.zeros(axial.size * lateral.size, dtype=np.int64)
@@ -182,31 +178,14 @@ class DelayAndSumDetector:
             shape=(counts.size, acq.n_samples * acq.n_channels),
         )
         coarse.sort_indices()                 # memory order within a row: about 10 % faster
-        freqs = np.fft.rfftfreq(acq.n_samples, 1 / acq.fs_hz)
-        sigma_f = cfg.fractional_bandwidth * cfg.centre_frequency_hz / (2 * math.sqrt(2 * math.log(2)))
-        band = 2 * np.exp(-0.5 * ((freqs - cfg.centre_frequency_hz) / sigma_f) ** 2)
-        band[0] = 0.0
-        return _Tables(acq, lateral, axial, coarse, band.astype(np.complex64), carrier_bin)
+        return _Tables(acq, lateral, axial, coarse, band)
 
     # -- stages ------------------------------------------------------------------------------
-
-    def _baseband(self, frame: ChannelFrame, t: _Tables) -> npt.NDArray[np.complex64]:
-        """Band-passed analytic signal, demodulated by the carrier bin; two zero rows after it."""
-        n = frame.n_samples
-        spectrum = scipy.fft.rfft(frame.samples.astype(np.float32), axis=0, workers=1)
-        spectrum *= t.band[:, None]
-        shifted = np.zeros((n + 2, frame.n_channels), dtype=np.complex64)
-        k, m = t.carrier_bin, spectrum.shape[0]
-        # bins k..m-1 go to 0..m-1-k (positive baseband), bins 1..k-1 wrap to n-k+1..n-1
-        shifted[: m - k] = spectrum[k:]
-        shifted[n - k + 1 : n] = spectrum[1:k]
-        shifted[:n] = scipy.fft.ifft(shifted[:n], axis=0, workers=1, overwrite_x=True)
-        return shifted
 
     def image(self, frame: ChannelFrame) -> DasImage:
         """The coarse beamformed envelope the candidates are picked from."""
         t = self._tables_for(_Acquisition.of(frame))
-        return DasImage(self._coarse(self._baseband(frame, t), t), t.lateral_m, t.axial_m)
+        return DasImage(self._coarse(baseband(frame, t.band), t), t.lateral_m, t.axial_m)
 
     def _coarse(self, iq: npt.NDArray[np.complex64], t: _Tables) -> npt.NDArray[np.float32]:
         summed = np.asarray(t.coarse @ iq[: t.acq.n_samples].reshape(-1))
@@ -244,80 +223,41 @@ class DelayAndSumDetector:
         return picked
 
     def _screen(
-        self, iq: npt.NDArray[np.complex64], t: _Tables, lateral_m: float, axial_m: float
+        self, iq: npt.NDArray[np.complex64], frame: ChannelFrame, t: _Tables, lateral_m: float, axial_m: float
     ) -> tuple[float, float] | None:
         """A cheap coherent patch around a coarse peak: its centroid, or None for a lobe or noise.
 
         The coarse peak may sit on a sidelobe, a grating lobe or a noise speckle; what tells
         them from a source is the coherence at the patch's brightest pixel.
         """
-        img, lat, ax, coherence = self._patch(iq, t, lateral_m, axial_m, self.config.screen_points)
-        if coherence < self.config.min_coherence:
+        p = self._patch(iq, frame, t, lateral_m, axial_m, self.config.screen_points)
+        if p.coherence < self.config.min_coherence:
             return None
-        return self._centroid(img, lat, ax)
+        return centroid(p, self.config.centroid_fraction)
 
     def _refine(
-        self, iq: npt.NDArray[np.complex64], t: _Tables, lateral_m: float, axial_m: float
+        self, iq: npt.NDArray[np.complex64], frame: ChannelFrame, t: _Tables, lateral_m: float, axial_m: float
     ) -> tuple[float, float, float]:
         """(lateral, axial, coherence): the fine patch's energy centroid around a screened point."""
-        img, lat, ax, coherence = self._patch(iq, t, lateral_m, axial_m, self.config.refine_points)
-        x, z = self._centroid(img, lat, ax)
-        return x, z, coherence
-
-    def _centroid(
-        self, img: npt.NDArray[np.float32], lat: npt.NDArray[np.float64], ax: npt.NDArray[np.float64]
-    ) -> tuple[float, float]:
-        """Energy centroid above `centroid_fraction` of the patch maximum: both edge arcs count."""
-        peak = float(img.max())
-        w = np.square(img.astype(np.float64)) - (self.config.centroid_fraction * peak) ** 2
-        np.maximum(w, 0, out=w)
-        total = float(w.sum())
-        if total <= 0:
-            return float(lat[lat.size // 2]), float(ax[ax.size // 2])
-        return float(w.sum(axis=0) @ lat) / total, float(w.sum(axis=1) @ ax) / total
+        p = self._patch(iq, frame, t, lateral_m, axial_m, self.config.refine_points)
+        x, z = centroid(p, self.config.centroid_fraction)
+        return x, z, p.coherence
 
     def _patch(
-        self,
-        iq: npt.NDArray[np.complex64],
-        t: _Tables,
-        lateral_m: float,
-        axial_m: float,
+        self, iq: npt.NDArray[np.complex64], frame: ChannelFrame, t: _Tables, lateral_m: float, axial_m: float,
         points: tuple[int, int],
-    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float64], npt.NDArray[np.float64], float]:
-        """Coherent image of a window around a point, its axes, and the coherence at its maximum."""
+    ) -> CoherentPatch:
+        """Coherent image of a window around a point; the lateral window follows the resolution."""
         cfg, acq = self.config, t.acq
         n_x, n_z = points
         wavelength = acq.sound_speed_m_s / cfg.centre_frequency_hz
         aperture = acq.n_channels * acq.element_pitch_m
-        # The lateral window follows the lateral resolution, which coarsens with range.
-        reach = 1.5 * wavelength * math.hypot(lateral_m, axial_m) / aperture
+        reach = 1.5 * wavelength * math.hypot(lateral_m, axial_m) / aperture   # coarsens with range
         half_x = max(cfg.refine_half_width_m[0], reach)
         half_z = cfg.refine_half_width_m[1]
         lat = lateral_m + np.linspace(-half_x, half_x, n_x)
-        ax = np.maximum(axial_m + np.linspace(-half_z, half_z, n_z), 1e-4)
-        xe = acq.element_lateral_m.astype(np.float32)
-        dx2 = np.square(lat.astype(np.float32)[:, None] - xe[None, :])           # (x, ch)
-        z2 = np.square(ax.astype(np.float32))                                    # (z,)
-        s = np.sqrt(z2[:, None, None] + dx2[None, :, :])                          # (z, x, ch) metres
-        s *= np.float32(acq.fs_hz / acq.sound_speed_m_s)
-        s -= np.float32(acq.t0_s * acq.fs_hz)                                     # samples
-        i0 = s.astype(np.int32)                                                   # floor where s >= 0
-        frac = s - i0
-        i0[(s < 0) | (i0 >= acq.n_samples - 1)] = acq.n_samples                  # the zero rows
-        idx = i0 * acq.n_channels + np.arange(acq.n_channels, dtype=np.int32)
-        flat = iq.reshape(-1)
-        a = flat[idx]
-        b = flat[idx + acq.n_channels]
-        b -= a
-        b *= frac
-        a += b                                                                    # baseband at s
-        turns = s * np.float32(t.carrier_bin / acq.n_samples * _PHASE_TABLE_SIZE)
-        a *= self._phase[turns.astype(np.int64) & (_PHASE_TABLE_SIZE - 1)]        # carrier back
-        img = np.abs(a.sum(axis=2))
-        iz, ix = np.unravel_index(int(np.argmax(img)), img.shape)
-        magnitude_sum = float(np.abs(a[iz, ix]).sum())
-        coherence = float(img[iz, ix]) / magnitude_sum if magnitude_sum > 0 else 0.0
-        return img.astype(np.float32), lat, ax, coherence
+        ax = axial_m + np.linspace(-half_z, half_z, n_z)
+        return patch(iq, frame, t.band, lat, ax)
 
     def _score(self, contrast: float, coherence: float) -> float:
         """Contrast says a blob stands out of the background; coherence says it is a focused point."""
@@ -333,7 +273,7 @@ class DelayAndSumDetector:
     def detect(self, frame: ChannelFrame) -> list[Detection]:
         cfg = self.config
         t = self._tables_for(_Acquisition.of(frame))
-        iq = self._baseband(frame, t)
+        iq = baseband(frame, t.band)
         detections: list[Detection] = []
         contrasts: list[float] = []
         near = cfg.min_separation_m / 2
@@ -342,10 +282,10 @@ class DelayAndSumDetector:
             return any(math.hypot(x - d.lateral_m, z - d.axial_m) < near for d in detections)
 
         for x, z, contrast in self._candidates(self._coarse(iq, t), t):
-            screened = self._screen(iq, t, x, z)
+            screened = self._screen(iq, frame, t, x, z)
             if screened is None or taken(*screened):
                 continue           # a lobe, noise, or a stronger blob's flank leading back to it
-            fx, fz, coherence = self._refine(iq, t, *screened)
+            fx, fz, coherence = self._refine(iq, frame, t, *screened)
             if taken(fx, fz):
                 continue
             amplitude = signal_amplitude(frame, fx, fz, centre_frequency_hz=cfg.centre_frequency_hz)

@@ -42,9 +42,10 @@ def dataset_command(out: Path, frames: int, seed: int, variant: str, shard_frame
 
 def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: int, lr: float,
                   max_frames: int | None, threads: int, checkpoint_every: int, console: Console,
-                  bad_input: BadInput, calibrate_frames: int = 0) -> None:
+                  bad_input: BadInput, head_frames: int = 0, init: Path | None = None) -> None:
     from hil.tracking.learned.dataset import load_manifest
-    from hil.tracking.learned.train import TrainConfig, calibrate_scores, train
+    from hil.tracking.learned.train import TrainConfig, train
+    from hil.tracking.learned.waveforms import fit_head
 
     try:
         load_manifest(data)
@@ -52,8 +53,10 @@ def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: i
         raise bad_input(f"--data: {exc}") from None
     if epochs <= 0 or batch_size < 1 or lr <= 0:
         raise bad_input("--epochs, --batch-size and --lr must be positive")
+    if init is not None and not init.is_file():
+        raise bad_input(f"--init: {init}: weights file not found")
     tc = TrainConfig(data, out, seed, epochs, batch_size, lr, max_frames=max_frames, threads=threads,
-                     checkpoint_every=checkpoint_every)
+                     checkpoint_every=checkpoint_every, init_weights=init)
     with _progress(console) as bar:
         task = bar.add_task("training", total=None, info="")
 
@@ -73,10 +76,12 @@ def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: i
         last = sum(result.losses[-20:]) / max(1, len(result.losses[-20:]))
         console.print(f"{result.steps} steps on {result.device} in {result.wall_s:.1f} s; loss {first:.3f} -> "
                       f"{last:.3f}; wrote {result.out} (sha256 {result.sha256})")
-        if calibrate_frames > 0:
-            cal = calibrate_scores(result.out, calibrate_frames)
-            console.print(f"score calibration on {calibrate_frames} held-out frames: {cal['detections']} "
-                          f"detections, {100 * cal['precision']:.1f} % right; sha256 now {cal['sha256']}")
+        if head_frames > 0:
+            with console.status(f"fitting the waveform head on {head_frames} held-out frames"):
+                head = fit_head(result.out, head_frames)
+            console.print(f"waveform head on {head_frames} held-out frames: {head['waveforms']} waveforms "
+                          f"(source / artifact / nothing {head['class_counts']}), log loss {head['log_loss']}; "
+                          f"sha256 now {head['sha256']}")
 
 
 def detect_command(frames: Path, out: Path, detector: str, console: Console, bad_input: BadInput) -> None:

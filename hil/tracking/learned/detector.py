@@ -23,7 +23,8 @@ import torch
 from drivers.interfaces import ChannelFrame
 from hil.tracking.amplitude import signal_amplitude
 from hil.tracking.detection import Detection, DetectionLabel, Detector
-from hil.tracking.learned.model import ModelConfig, PANet, decode, prepare_samples
+from hil.tracking.learned.model import ModelConfig, PANet, RawDetection, decode, fold_batch_norms, prepare_samples
+from hil.tracking.learned.waveforms import WaveformHead, locate_waveforms, waveform_features
 
 __all__ = ["MODELS_DIR", "LearnedDetector", "ProximalRule", "bench_inference", "default_weights"]
 
@@ -40,7 +41,8 @@ class LearnedDetector:
     """The CenterNet-style network (`model.PANet`) behind the `Detector` interface."""
 
     def __init__(self, weights_path: Path | str, threads: int | None = None, threshold: float = 0.2,
-                 max_detections: int = 6, name: str | None = None) -> None:
+                 max_detections: int = 6, name: str | None = None, use_head: bool = True,
+                 min_probability: float = 0.1, max_peaks: int = 10) -> None:
         path = Path(weights_path)
         if not path.is_file():
             raise ValueError(f"{path}: weights file not found")
@@ -58,9 +60,10 @@ class LearnedDetector:
         if not isinstance(payload, dict) or payload.get("format") != WEIGHTS_FORMAT:
             raise ValueError(f"{path}: format is not {WEIGHTS_FORMAT!r}")
         self.config = ModelConfig.from_dict(payload["config"])
-        cal = payload.get("score_calibration")
-        self.calibration: tuple[list[float], list[float]] | None = (
-            (list(cal["raw"]), list(cal["calibrated"])) if isinstance(cal, dict) else None)
+        head = payload.get("waveform_head") if use_head else None
+        self.head = WaveformHead(head) if isinstance(head, dict) else None
+        self.min_probability = min_probability
+        self.max_peaks = max_peaks if self.head is not None or not use_head else max_detections
         self.training = payload.get("training", {})
         self.name = name or str(payload.get("variant", self.config.variant))
         self.weights_path = path
@@ -69,7 +72,9 @@ class LearnedDetector:
         torch.set_num_threads(threads if threads is not None else int(os.environ.get("HIL_TORCH_THREADS", "2")))
         model = PANet(self.config)
         model.load_state_dict(payload["state_dict"])
-        self.model = model.eval().to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        model.eval()
+        fold_batch_norms(model)           # inference only: about 15 % of the network's time
+        self.model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self._lock = threading.Lock()
 
     def raw(self, frame: ChannelFrame) -> torch.Tensor:
@@ -79,20 +84,33 @@ class LearnedDetector:
             out: torch.Tensor = self.model(torch.from_numpy(x)[None, None])[0]
         return out
 
+    def peaks(self, frame: ChannelFrame) -> list[RawDetection]:
+        """The network's peaks, strongest first (raw scores: the heat evidence)."""
+        return decode(self.raw(frame), frame.sound_speed_m_s, self.config, self.threshold, self.max_peaks)
+
     def detect(self, frame: ChannelFrame) -> list[Detection]:
-        out = self.raw(frame)
-        found = decode(out, frame.sound_speed_m_s, self.config, self.threshold, self.max_detections)
+        found = self.peaks(frame)
+        if self.head is not None:
+            return self._detect_with_head(frame, found)
         return [
-            Detection(_LABELS[d.cls], d.lateral_m, d.axial_m, self.score(d.score),
+            Detection(_LABELS[d.cls], d.lateral_m, d.axial_m, min(max(d.score, 0.0), 1.0),
                       signal_amplitude(frame, d.lateral_m, d.axial_m))
             for d in found
         ]
 
-    def score(self, raw: float) -> float:
-        """The raw heat evidence mapped through the file's score calibration (when it has one), 0..1."""
-        if self.calibration is not None:
-            raw = float(np.interp(raw, *self.calibration))
-        return min(max(raw, 0.0), 1.0)
+    def _detect_with_head(self, frame: ChannelFrame, peaks: list[RawDetection]) -> list[Detection]:
+        assert self.head is not None
+        waves = locate_waveforms(frame, peaks)
+        probs = self.head.probabilities(waveform_features(frame, waves))
+        out = []
+        for w, p in zip(waves, probs, strict=True):
+            k = int(np.argmax(p[:2]))
+            if p[k] < self.min_probability:
+                continue
+            x, z = w.apex.lateral_m, w.apex.axial_m
+            out.append(Detection(_LABELS[k], x, z, float(p[k]), signal_amplitude(frame, x, z)))
+        out.sort(key=lambda d: -d.score)
+        return out[: self.max_detections]
 
 
 class ProximalRule:

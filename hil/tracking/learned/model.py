@@ -49,6 +49,7 @@ __all__ = [
     "decode",
     "encode_targets",
     "first_arrival_s",
+    "fold_batch_norms",
     "prepare_samples",
 ]
 
@@ -157,6 +158,30 @@ class PANet(nn.Module):
         y = self.merge(z)
         out: torch.Tensor = self.head(y)                  # (B, 4 * L, rows)
         return out.view(b, 4, self.cfg.n_lateral, r).transpose(2, 3)
+
+
+def fold_batch_norms(model: nn.Module) -> nn.Module:
+    """Fold every eval-mode batch norm that follows a convolution in a Sequential into it, in place.
+
+    conv(x) * g + b with g = gamma / sqrt(var + eps), b = beta - mean * g: the same outputs (to
+    float rounding) with one pass over the activations fewer per layer.
+    """
+    for seq in [m for m in model.modules() if isinstance(m, nn.Sequential)]:
+        layers = list(seq)
+        for k in range(len(layers) - 1):
+            conv, bn = layers[k], layers[k + 1]
+            if not (isinstance(conv, nn.Conv1d | nn.Conv2d) and isinstance(bn, nn.BatchNorm1d | nn.BatchNorm2d)):
+                continue
+            assert bn.running_var is not None and bn.running_mean is not None
+            with torch.no_grad():
+                g = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+                conv.weight.mul_(g.view(-1, *([1] * (conv.weight.dim() - 1))))
+                bias = bn.bias - bn.running_mean * g
+                if conv.bias is not None:
+                    bias = bias + conv.bias * g
+                conv.bias = nn.Parameter(bias)
+            seq[k + 1] = nn.Identity()
+    return model
 
 
 def prepare_samples(
@@ -269,6 +294,8 @@ class RawDetection:
     lateral_m: float
     axial_m: float
     score: float
+    evidence: tuple[float, float] = (0.0, 0.0)   # (source, artifact) heat mass at the peak, 0..1
+    first_arrival_s: float = 0.0                  # the anchor: one-way time to the nearest element
 
 
 MASS_WINDOW = (3, 3)        # (rows, lateral cells) summed for a detection's score
@@ -279,6 +306,19 @@ def target_mass(cfg: ModelConfig, window: tuple[int, int] = MASS_WINDOW) -> floa
     rows = sum(math.exp(-0.5 * (k / cfg.sigma_rows) ** 2) for k in range(-(window[0] // 2), window[0] // 2 + 1))
     cols = sum(math.exp(-0.5 * (k / cfg.sigma_cells) ** 2) for k in range(-(window[1] // 2), window[1] // 2 + 1))
     return rows * cols
+
+
+_NEIGHBOURS = np.array([(di, dj) for di in (-1, 0, 1) for dj in (-1, 0, 1)])    # 3 x 3, centre at 4
+
+
+def _window_heat(padded_logits: npt.NDArray[np.floating], cls: npt.NDArray[np.int64], rows: npt.NDArray[np.int64],
+                 cols: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
+    """Heat of the 3 x 3 cells around each (class, row, col): (cells, 9); zero beyond the map."""
+    r = rows[:, None] + 1 + _NEIGHBOURS[None, :, 0]
+    c = cols[:, None] + 1 + _NEIGHBOURS[None, :, 1]
+    logits = padded_logits[cls[:, None], r, c].astype(np.float64)
+    heat: npt.NDArray[np.float64] = 1.0 / (1.0 + np.exp(-logits))     # -inf padding -> 0
+    return heat
 
 
 def decode(out: torch.Tensor, sound_speed_m_s: float, cfg: ModelConfig, threshold: float = 0.3,
@@ -295,22 +335,26 @@ def decode(out: torch.Tensor, sound_speed_m_s: float, cfg: ModelConfig, threshol
     With `"peak"`, the peak probability. Strongest first, a candidate within `min_separation_m` of a
     stronger one (of either class: one waveform is one detection) is dropped.
     """
-    heat = torch.sigmoid(out[:2])
-    peaks = heat == F.max_pool2d(heat[None], 3, stride=1, padding=1)[0]
-    cand = torch.nonzero(peaks & (heat > threshold))
-    if cand.numel() == 0:
+    o = np.ascontiguousarray(out.detach().numpy())
+    # numpy, and only at the cells above the threshold: a dozen whole-map torch ops cost 2 ms
+    threshold_logit = math.log(threshold / (1.0 - threshold))
+    cand = np.argwhere(o[:2] > threshold_logit)
+    if cand.size == 0:
         return []
-    if score_mode == "mass":
-        wr, wc = MASS_WINDOW
-        mass = F.avg_pool2d(heat[None], (wr, wc), stride=1, padding=(wr // 2, wc // 2), count_include_pad=True)[0]
-        mass = mass * (wr * wc / target_mass(cfg))
-        scores = mass[cand[:, 0], cand[:, 1], cand[:, 2]].clamp(0.0, 1.0)
-    else:
-        scores = heat[cand[:, 0], cand[:, 1], cand[:, 2]]
-    order = torch.argsort(scores, descending=True)[: 4 * max_detections]
-    picked = cand[order]
-    off = out[2:, picked[:, 1], picked[:, 2]].numpy()
-    cells, values = picked.numpy(), scores[order].numpy()
+    padded = np.pad(o[:2], ((0, 0), (1, 1), (1, 1)), constant_values=-np.inf)
+    window = _window_heat(padded, cand[:, 0], cand[:, 1], cand[:, 2])
+    keep = window[:, 4] >= window.max(axis=1)                  # 3 x 3 local maxima
+    cand, window = cand[keep], window[keep]
+    if cand.size == 0:
+        return []
+    norm = target_mass(cfg)
+    scores = np.clip(window.sum(axis=1) / norm, 0.0, 1.0) if score_mode == "mass" else window[:, 4]
+    order = np.argsort(-scores, kind="stable")[: 4 * max_detections]
+    cells, values = cand[order], scores[order]
+    off = o[2:, cells[:, 1], cells[:, 2]]
+    evidence = np.stack([_window_heat(padded, np.full(len(cells), k), cells[:, 1], cells[:, 2]).sum(axis=1)
+                         for k in (0, 1)]) / norm                   # (2, candidates): both classes
+    np.clip(evidence, 0.0, 1.0, out=evidence)
     t = (cells[:, 1] + off[0]) * cfg.axial_stride / cfg.fs_hz
     x = cfg.lateral_range_m[0] + (cells[:, 2] + off[1]) * cfg.lateral_cell_m
     dx = x - _nearest_element(x, cfg)
@@ -319,7 +363,8 @@ def decode(out: torch.Tensor, sound_speed_m_s: float, cfg: ModelConfig, threshol
     for k in range(len(values)):
         if any(math.hypot(x[k] - d.lateral_m, z[k] - d.axial_m) < min_separation_m for d in found):
             continue
-        found.append(RawDetection(int(cells[k, 0]), float(x[k]), float(z[k]), float(values[k])))
+        found.append(RawDetection(int(cells[k, 0]), float(x[k]), float(z[k]), float(values[k]),
+                                  (float(evidence[0, k]), float(evidence[1, k])), float(t[k])))
         if len(found) == max_detections:
             break
     return found

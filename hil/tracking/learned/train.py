@@ -52,6 +52,7 @@ class TrainConfig:
     offset_weight: float = 1.0
     checkpoint_every: int = 0         # also write the weights every N steps (0: only at the end)
     crop_samples: int | None = 512    # train on time crops holding the labels (half the cost); None: whole
+    init_weights: Path | None = None  # fine-tune: start from this weights file's network
 
 
 @dataclass
@@ -175,7 +176,13 @@ def train(tc: TrainConfig, progress: Callable[[int, int, float], None] | None = 
     cfg = ModelConfig(n_channels=first.channel_data.shape[2], n_samples=first.channel_data.shape[1],
                       fs_hz=first.fs_hz, pitch_m=first.element_pitch_m, variant=variant)
     offsets = np.cumsum([0] + [s.n_frames for s in shards])
-    model: nn.Module = PANet(cfg).to(device)
+    net = PANet(cfg)
+    if tc.init_weights is not None:
+        start = torch.load(tc.init_weights, map_location="cpu", weights_only=True)
+        if ModelConfig.from_dict(start["config"]) != cfg:
+            raise ValueError(f"{tc.init_weights}: its model config differs from the one {tc.data} needs")
+        net.load_state_dict(start["state_dict"])
+    model: nn.Module = net.to(device)
     if device.type == "cpu":
         model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     core = model
@@ -235,82 +242,6 @@ def train(tc: TrainConfig, progress: Callable[[int, int, float], None] | None = 
     return result if rank == 0 else None
 
 
-def _isotonic(y: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Pool-adjacent-violators: the non-decreasing fit of `y` with weights `w`."""
-    vals, wts, counts = [], [], []
-    for yi, wi in zip(y.tolist(), w.tolist(), strict=True):
-        vals.append(yi)
-        wts.append(wi)
-        counts.append(1)
-        while len(vals) > 1 and vals[-2] > vals[-1]:
-            wsum = wts[-2] + wts[-1]
-            merged = (vals[-2] * wts[-2] + vals[-1] * wts[-1]) / wsum
-            c = counts[-2] + counts[-1]
-            del vals[-1], wts[-1], counts[-1]
-            vals[-1], wts[-1], counts[-1] = merged, wsum, c
-    return np.repeat(vals, counts)
-
-
-def calibrate_scores(weights: Path, n_frames: int = 2000, seed: int = 777, match_mm: float = 5.0,
-                     n_bins: int = 20) -> dict[str, Any]:
-    """Map the raw heat evidence to the probability that a detection is right; store it in the file.
-
-    Renders `n_frames` held-out frames of the file's variant (seed `seed`, not a training seed),
-    runs the network with no calibration and a low threshold, calls a detection right when a
-    label of its class lies within `match_mm`, bins the raw scores by quantile, and fits a
-    non-decreasing map (isotonic regression) from raw score to the fraction right. The map is
-    written into the weights file (`score_calibration`) and the `.sha256` rewritten.
-    """
-    from drivers.interfaces import ChannelFrame
-    from hil.tracking.learned.dataset import render_shard
-    from hil.tracking.learned.model import decode, prepare_samples
-    from sim_backends.acoustics import ProbeGeometry
-
-    payload = torch.load(weights, map_location="cpu", weights_only=True)
-    cfg = ModelConfig.from_dict(payload["config"])
-    model = PANet(cfg)
-    model.load_state_dict(payload["state_dict"])
-    model.eval()
-    shard = render_shard(ProbeGeometry(), cfg.variant, seed, 0, n_frames)
-    raw: list[float] = []
-    right: list[float] = []
-    for f in range(shard.n_frames):
-        frame = ChannelFrame(shard.channel_data[f], shard.fs_hz, float(shard.sound_speed_m_s[f]),
-                             shard.element_pitch_m, 0.0, f, f, 0)
-        x = prepare_samples(frame.samples, frame.fs_hz, 0.0, cfg)
-        with torch.inference_mode():
-            out = model(torch.from_numpy(x)[None, None])[0]
-        rows = shard.labels_of(f)
-        for d in decode(out, frame.sound_speed_m_s, cfg, threshold=0.1):
-            ok = any(int(shard.label_class[r]) == d.cls and 1e3 * math.hypot(
-                d.lateral_m - shard.label_lateral_m[r], d.axial_m - shard.label_axial_m[r]) <= match_mm for r in rows)
-            raw.append(d.score)
-            right.append(float(ok))
-    r, y = np.asarray(raw), np.asarray(right)
-    order = np.argsort(r, kind="stable")
-    r, y = r[order], y[order]
-    edges = np.unique(np.quantile(r, np.linspace(0, 1, n_bins + 1)))
-    idx = np.clip(np.searchsorted(edges, r, side="right") - 1, 0, len(edges) - 2)
-    centres, precision, weight = [], [], []
-    for b in range(len(edges) - 1):
-        sel = idx == b
-        if sel.any():
-            centres.append(float(r[sel].mean()))
-            precision.append(float(y[sel].mean()))
-            weight.append(float(sel.sum()))
-    fitted = _isotonic(np.asarray(precision), np.asarray(weight))
-    calibration = {"raw": [0.0, *centres, 1.0], "calibrated": [0.0, *[round(float(v), 4) for v in fitted],
-                                                                 float(max(fitted[-1], fitted.max()))],
-                   "frames": n_frames, "seed": seed, "match_mm": match_mm, "detections": int(r.size),
-                   "precision": round(float(y.mean()), 4)}
-    payload["score_calibration"] = calibration
-    torch.save(payload, weights)
-    digest = sha256_of(weights)
-    weights.with_name(weights.name + ".sha256").write_text(f"{digest}  {weights.name}\n")
-    calibration["sha256"] = digest
-    return calibration
-
-
 def main(argv: list[str] | None = None) -> None:
     """Entry point for torchrun (`python -m hil.tracking.learned.train`)."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -322,22 +253,25 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--lr", type=float, default=3e-3)
     p.add_argument("--max-frames", type=int, default=None)
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--calibrate-frames", type=int, default=2000, help="score calibration frames (0: none)")
-    p.add_argument("--calibrate-only", action="store_true", help="only (re)calibrate the scores of --out")
+    p.add_argument("--init", type=Path, default=None, help="fine-tune from this weights file")
+    p.add_argument("--head-frames", type=int, default=8000, help="held-out frames for the waveform head (0: none)")
+    p.add_argument("--head-only", action="store_true", help="only (re)fit the waveform head of --out")
     a = p.parse_args(argv)
-    if a.calibrate_only:
+    from hil.tracking.learned.waveforms import fit_head
+
+    if a.head_only:
         torch.set_num_threads(max(1, a.threads))
-        print(calibrate_scores(a.out, a.calibrate_frames))
+        print(fit_head(a.out, a.head_frames))
         return
     if a.data is None:
-        p.error("--data is required (unless --calibrate-only)")
+        p.error("--data is required (unless --head-only)")
     res = train(TrainConfig(a.data, a.out, a.seed, a.epochs, a.batch_size, a.lr, max_frames=a.max_frames,
-                            threads=a.threads),
+                            threads=a.threads, init_weights=a.init),
                 progress=lambda s, n, v: print(f"step {s}/{n} loss {v:.4f}") if s % 50 == 0 or s == n else None)
     if res is not None:
         print(f"wrote {res.out} sha256 {res.sha256} in {res.wall_s:.1f} s")
-        if a.calibrate_frames > 0:
-            print(calibrate_scores(res.out, a.calibrate_frames))
+        if a.head_frames > 0:
+            print(fit_head(res.out, a.head_frames))
 
 
 if __name__ == "__main__":
