@@ -26,7 +26,7 @@ from hil.tracking.learned.dataset import (
     write_dataset,
 )
 from hil.tracking.learned.detector import MODELS_DIR, LearnedDetector, ProximalRule
-from hil.tracking.learned.model import ModelConfig, decode, encode_targets, prepare_samples
+from hil.tracking.learned.model import ModelConfig, decode, encode_targets, evidence_at, prepare_samples
 from hil.tracking.learned.train import TrainConfig, train
 from hil.tracking.learned.waveforms import FEATURES, WaveformHead, fit_head, locate_waveforms
 from hil.tracking.registry import DETECTORS
@@ -304,3 +304,13 @@ def test_fit_head_stores_a_head_the_detector_loads(tmp_path: Path) -> None:
     assert det.head is not None and det.head.state["features"] == list(FEATURES) and len(det.head.members) == 2
     dets = det.detect(_fixed_frames()[0][0])
     assert all(0.0 <= d.score <= 1.0 and d.label in ("source", "artifact") for d in dets)
+
+
+def test_evidence_at_reads_the_network_where_the_source_is() -> None:
+    det = LearnedDetector(SHIPPED)
+    frame = _frame([Sphere(2e-3, 40e-3, 1.5e-3, 1.0)], snr_db=2.0)
+    out, _ = det.network(frame)
+    here = evidence_at(out, 2e-3, 40e-3, 1540.0, det.config)
+    away = evidence_at(out, -30e-3, 80e-3, 1540.0, det.config)
+    assert here[0] > 0.3 and here[0] > here[1] and max(away) < 0.05
+    assert evidence_at(out, 0.0, 1.0, 1540.0, det.config) == (0.0, 0.0)        # off the grid

@@ -84,33 +84,37 @@ class LearnedDetector:
             out: torch.Tensor = self.model(torch.from_numpy(x)[None, None])[0]
         return out
 
+    def network(self, frame: ChannelFrame) -> tuple[torch.Tensor, list[RawDetection]]:
+        """The network's output and its peaks, strongest first (raw scores: the heat evidence)."""
+        out = self.raw(frame)
+        return out, decode(out, frame.sound_speed_m_s, self.config, self.threshold, self.max_peaks)
+
     def peaks(self, frame: ChannelFrame) -> list[RawDetection]:
-        """The network's peaks, strongest first (raw scores: the heat evidence)."""
-        return decode(self.raw(frame), frame.sound_speed_m_s, self.config, self.threshold, self.max_peaks)
+        return self.network(frame)[1]
 
     def detect(self, frame: ChannelFrame) -> list[Detection]:
-        found = self.peaks(frame)
+        out, found = self.network(frame)
         if self.head is not None:
-            return self._detect_with_head(frame, found)
+            return self._detect_with_head(frame, found, out)
         return [
             Detection(_LABELS[d.cls], d.lateral_m, d.axial_m, min(max(d.score, 0.0), 1.0),
                       signal_amplitude(frame, d.lateral_m, d.axial_m))
             for d in found
         ]
 
-    def _detect_with_head(self, frame: ChannelFrame, peaks: list[RawDetection]) -> list[Detection]:
+    def _detect_with_head(self, frame: ChannelFrame, peaks: list[RawDetection], out: torch.Tensor) -> list[Detection]:
         assert self.head is not None
-        waves = locate_waveforms(frame, peaks)
+        waves = locate_waveforms(frame, peaks, out, self.config)
         probs = self.head.probabilities(waveform_features(frame, waves))
-        out = []
+        found = []
         for w, p in zip(waves, probs, strict=True):
             k = int(np.argmax(p[:2]))
             if p[k] < self.min_probability:
                 continue
             x, z = w.apex.lateral_m, w.apex.axial_m
-            out.append(Detection(_LABELS[k], x, z, float(p[k]), signal_amplitude(frame, x, z)))
-        out.sort(key=lambda d: -d.score)
-        return out[: self.max_detections]
+            found.append(Detection(_LABELS[k], x, z, float(p[k]), signal_amplitude(frame, x, z)))
+        found.sort(key=lambda d: -d.score)
+        return found[: self.max_detections]
 
 
 class ProximalRule:

@@ -48,6 +48,7 @@ __all__ = [
     "RawDetection",
     "decode",
     "encode_targets",
+    "evidence_at",
     "first_arrival_s",
     "fold_batch_norms",
     "prepare_samples",
@@ -319,6 +320,24 @@ def _window_heat(padded_logits: npt.NDArray[np.floating], cls: npt.NDArray[np.in
     logits = padded_logits[cls[:, None], r, c].astype(np.float64)
     heat: npt.NDArray[np.float64] = 1.0 / (1.0 + np.exp(-logits))     # -inf padding -> 0
     return heat
+
+
+def evidence_at(out: torch.Tensor, lateral_m: float, axial_m: float, sound_speed_m_s: float,
+                cfg: ModelConfig) -> tuple[float, float]:
+    """(source, artifact) heat mass of the network output (4, R, L) at the anchor cell of an apex.
+
+    What the network says about a place, whether or not it made a peak there.
+    """
+    u = float(first_arrival_s(lateral_m, axial_m, sound_speed_m_s, cfg)) * cfg.fs_hz / cfg.axial_stride
+    v = (lateral_m - cfg.lateral_range_m[0]) / cfg.lateral_cell_m
+    i, j = math.floor(u), math.floor(v)
+    if not (0 <= i < cfg.n_rows and 0 <= j < cfg.n_lateral):
+        return 0.0, 0.0
+    rows, cols = np.meshgrid(np.arange(i - 1, i + 2), np.arange(j - 1, j + 2), indexing="ij")
+    ok = (rows >= 0) & (rows < cfg.n_rows) & (cols >= 0) & (cols < cfg.n_lateral)
+    logits = out.detach().numpy()[:2, rows[ok], cols[ok]].astype(np.float64)
+    mass = (1.0 / (1.0 + np.exp(-logits))).sum(axis=1) / target_mass(cfg)
+    return float(min(mass[0], 1.0)), float(min(mass[1], 1.0))
 
 
 def decode(out: torch.Tensor, sound_speed_m_s: float, cfg: ModelConfig, threshold: float = 0.3,

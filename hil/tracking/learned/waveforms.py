@@ -43,7 +43,7 @@ from hil.tracking.coherent import (
     refine_apex,
     reflection_coherence,
 )
-from hil.tracking.learned.model import RawDetection
+from hil.tracking.learned.model import ModelConfig, RawDetection, evidence_at
 
 __all__ = ["FEATURES", "Waveform", "WaveformHead", "fit_head", "locate_waveforms", "waveform_features"]
 
@@ -53,7 +53,8 @@ ELEMENT_WIDTH_M = 0.25e-3
 SEARCH = ApexSearch()
 FEATURES = ("source_evidence", "artifact_evidence", "coherence", "relative_strength", "log_relative_strength",
             "depth_behind_strongest", "outside_aperture", "axial", "peaks_merged", "other_waveforms",
-            "strongest_other", "reflection_gain", "reflection_shift")
+            "strongest_other", "reflection_gain", "reflection_shift", "apex_source_evidence",
+            "apex_artifact_evidence")
 FOCUSED = SEARCH.focused  # coherence above which a waveform counts as one
 CLASSES = ("source", "artifact", "nothing")
 
@@ -69,6 +70,7 @@ class Waveform:
     peaks: int
     strength: float = 0.0                 # implied absorber strength (arbitrary units)
     reflection: tuple[float, float] = (0.0, 0.0)   # (coherence gain, delay in m) of the best reflection fit
+    apex_evidence: tuple[float, float] = (0.0, 0.0)  # the network's (source, artifact) heat at the apex
 
 
 def _covered(w: Waveform, d: RawDetection, frame: ChannelFrame) -> bool:
@@ -97,8 +99,13 @@ def _receive_gain(frame: ChannelFrame, lateral_m: float, axial_m: float) -> floa
     return float(np.sum(directivity * np.maximum(axial_m / rho, 0.0) / rho))
 
 
-def locate_waveforms(frame: ChannelFrame, peaks: list[RawDetection]) -> list[Waveform]:
-    """Network peaks (strongest first) -> waveforms placed by the beamformer, merged."""
+def locate_waveforms(frame: ChannelFrame, peaks: list[RawDetection], out: torch.Tensor | None = None,
+                     cfg: ModelConfig | None = None) -> list[Waveform]:
+    """Network peaks (strongest first) -> waveforms placed by the beamformer, merged.
+
+    With the network output `out` (and its `cfg`), each waveform also gets the network's heat
+    at its final apex, which may differ from the peak that led there.
+    """
     if not peaks:
         return []
     band = matched_band(frame.n_samples, frame.fs_hz, CENTRE_FREQUENCY_HZ, FRACTIONAL_BANDWIDTH)
@@ -124,6 +131,8 @@ def locate_waveforms(frame: ChannelFrame, peaks: list[RawDetection]) -> list[Wav
         coh = reflection_coherence(iq, frame, band, w.apex.lateral_m, w.apex.axial_m)
         best = int(np.argmax(coh))
         w.reflection = (float(coh[best] - coh[0]), REFLECTION_SHIFTS_M[best])
+        if out is not None and cfg is not None:
+            w.apex_evidence = evidence_at(out, w.apex.lateral_m, w.apex.axial_m, frame.sound_speed_m_s, cfg)
     return found
 
 
@@ -143,6 +152,7 @@ def waveform_features(frame: ChannelFrame, waveforms: list[Waveform]) -> npt.NDA
             float(np.clip((w.apex.axial_m - strongest.apex.axial_m) / 10e-3, -2.0, 2.0)),
             float(abs(w.apex.lateral_m) > half_aperture), w.apex.axial_m / 0.1, min(w.peaks, 6) / 6,
             min(len(others), 3) / 3, max(others, default=0.0), w.reflection[0], w.reflection[1] / 15e-3,
+            *w.apex_evidence,
         ])
     return np.asarray(rows, dtype=np.float32)
 
@@ -226,7 +236,8 @@ def fit_head(weights: Path, n_frames: int = 8000, seed: int = 777, match_mm: flo
     for f in range(shard.n_frames):
         frame = ChannelFrame(shard.channel_data[f], shard.fs_hz, float(shard.sound_speed_m_s[f]),
                              shard.element_pitch_m, float(shard.t0_s[f]), f, f, 0)
-        waves = locate_waveforms(frame, det.peaks(frame))
+        out, peaks = det.network(frame)
+        waves = locate_waveforms(frame, peaks, out, det.config)
         labels = [(int(shard.label_class[r]), float(shard.label_lateral_m[r]), float(shard.label_axial_m[r]))
                   for r in shard.labels_of(f)]
         xs.append(waveform_features(frame, waves))
