@@ -314,3 +314,13 @@ def test_evidence_at_reads_the_network_where_the_source_is() -> None:
     away = evidence_at(out, -30e-3, 80e-3, 1540.0, det.config)
     assert here[0] > 0.3 and here[0] > here[1] and max(away) < 0.05
     assert evidence_at(out, 0.0, 1.0, 1540.0, det.config) == (0.0, 0.0)        # off the grid
+
+
+def test_fit_head_refuses_a_network_that_finds_nothing(tmp_path: Path) -> None:
+    write_dataset(tmp_path / "d", 16, seed=4)
+    result = train(TrainConfig(tmp_path / "d", tmp_path / "m.pt", epochs=1.0, batch_size=8, threads=1))
+    assert result is not None
+    before = (tmp_path / "m.pt").read_bytes()
+    with pytest.raises(ValueError, match="too few to fit the waveform head"):
+        fit_head(tmp_path / "m.pt", n_frames=8, steps=5)
+    assert (tmp_path / "m.pt").read_bytes() == before

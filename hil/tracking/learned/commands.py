@@ -77,8 +77,11 @@ def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: i
         console.print(f"{result.steps} steps on {result.device} in {result.wall_s:.1f} s; loss {first:.3f} -> "
                       f"{last:.3f}; wrote {result.out} (sha256 {result.sha256})")
         if head_frames > 0:
-            with console.status(f"fitting the waveform head on {head_frames} held-out frames"):
-                head = fit_head(result.out, head_frames)
+            try:
+                with console.status(f"fitting the waveform head on {head_frames} held-out frames"):
+                    head = fit_head(result.out, head_frames)
+            except ValueError as exc:
+                raise bad_input(f"the network is written, without a waveform head: {exc}") from None
             console.print(f"waveform head on {head_frames} held-out frames: {head['waveforms']} waveforms "
                           f"(source / artifact / nothing {head['class_counts']}), log loss {head['log_loss']}; "
                           f"sha256 now {head['sha256']}")

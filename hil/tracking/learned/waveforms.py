@@ -228,8 +228,7 @@ def fit_head(weights: Path, n_frames: int = 8000, seed: int = 777, match_mm: flo
     from sim_backends.acoustics import ProbeGeometry
 
     sidecar = weights.with_name(weights.name + ".sha256")
-    sidecar.unlink(missing_ok=True)          # the head is being replaced: no stale checksum to check
-    det = LearnedDetector(weights, use_head=False)
+    det = LearnedDetector(weights, use_head=False)          # checks the file against its .sha256
     shard = render_shard(ProbeGeometry(), det.config.variant, seed, 0, n_frames)
     xs: list[npt.NDArray[np.float32]] = []
     ys: list[int] = []
@@ -244,6 +243,9 @@ def fit_head(weights: Path, n_frames: int = 8000, seed: int = 777, match_mm: flo
         ys.extend(_targets(labels, waves, match_mm * 1e-3))
     x = np.concatenate(xs)
     y = np.asarray(ys, dtype=np.int64)
+    if y.size < 20 or np.bincount(y, minlength=3)[0] < 10:
+        raise ValueError(f"{weights}: the network found {y.size} waveforms ({int((y == 0).sum())} sources) in "
+                         f"{n_frames} held-out frames, too few to fit the waveform head: train it longer")
     mean, std = x.mean(axis=0), np.maximum(x.std(axis=0), 1e-6)
     xt, yt = torch.from_numpy((x - mean) / std), torch.from_numpy(y)
     rng = np.random.default_rng(seed)
