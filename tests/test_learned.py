@@ -282,8 +282,8 @@ def test_locate_waveforms_merges_the_networks_ridge_into_one_waveform() -> None:
     det = LearnedDetector(SHIPPED)
     x, z = -45e-3, 50e-3
     frame = _frame([Sphere(x, z, 1.5e-3, 1.0)], snr_db=2.0)
-    peaks = det.peaks(frame)
-    waves = locate_waveforms(frame, peaks)
+    out, peaks = det.network(frame)
+    waves = locate_waveforms(frame, peaks, out, det.config)
     focused = [w for w in waves if w.apex.coherence > 0.8]
     assert len(focused) == 1 and sum(w.peaks for w in waves) <= len(peaks)
     assert math.hypot(focused[0].apex.lateral_m - x, focused[0].apex.axial_m - z) < 0.5e-3
@@ -324,3 +324,11 @@ def test_fit_head_refuses_a_network_that_finds_nothing(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="too few to fit the waveform head"):
         fit_head(tmp_path / "m.pt", n_frames=8, steps=5)
     assert (tmp_path / "m.pt").read_bytes() == before
+
+
+def test_decode_refuses_a_threshold_outside_0_1() -> None:
+    out = torch.zeros(4, ModelConfig().n_rows, ModelConfig().n_lateral)
+    for bad in (0.0, 1.0, 1.5):
+        with pytest.raises(ValueError, match="threshold"):
+            decode(out, 1540.0, ModelConfig(), threshold=bad)
+    assert decode(out, 1540.0, ModelConfig(), threshold=0.6) == []       # heat 0.5 everywhere: below it

@@ -24,8 +24,10 @@ import numpy.typing as npt
 import scipy.fft
 
 from drivers.interfaces import ChannelFrame
+from hil.tracking.amplitude import DEFAULT_CENTRE_FREQUENCY_HZ
 
 __all__ = [
+    "MATCHED_FRACTIONAL_BANDWIDTH",
     "Apex",
     "ApexSearch",
     "Band",
@@ -35,12 +37,14 @@ __all__ = [
     "beamform_points",
     "centroid",
     "fine_apex",
+    "lateral_half_window_m",
     "matched_band",
     "patch",
     "refine_apex",
     "reflection_coherence",
 ]
 
+MATCHED_FRACTIONAL_BANDWIDTH = 0.74   # -6 dB, of the matched band-pass before demodulation (P4-2v)
 _PHASE_TABLE_SIZE = 4096            # carrier phase lookup: 0.09 degree steps
 _PHASE = np.exp(1j * (2 * np.pi * np.arange(_PHASE_TABLE_SIZE) / _PHASE_TABLE_SIZE)).astype(np.complex64)
 _PHASE.setflags(write=False)
@@ -83,6 +87,14 @@ def baseband(frame: ChannelFrame, band: Band) -> npt.NDArray[np.complex64]:
     shifted[n - k + 1 : n] = spectrum[1:k]
     shifted[:n] = scipy.fft.ifft(shifted[:n], axis=0, workers=1, overwrite_x=True)
     return shifted
+
+
+def lateral_half_window_m(frame: ChannelFrame, lateral_m: float, axial_m: float, at_least_m: float,
+                          centre_frequency_hz: float = DEFAULT_CENTRE_FREQUENCY_HZ) -> float:
+    """Half-width of a fine patch around a point: 1.5 lateral resolutions there (it coarsens with range)."""
+    wavelength = frame.sound_speed_m_s / centre_frequency_hz
+    reach = 1.5 * wavelength * math.hypot(lateral_m, axial_m) / (frame.n_channels * frame.element_pitch_m)
+    return max(at_least_m, reach)
 
 
 def _element_lateral_m(frame: ChannelFrame) -> npt.NDArray[np.float32]:
@@ -202,7 +214,7 @@ class ApexSearch:
     fine_half_width_m: tuple[float, float] = (1.5e-3, 2.0e-3)   # (lateral at least, axial)
     fine_points: tuple[int, int] = (11, 17)
     centroid_fraction: float = 0.3
-    centre_frequency_hz: float = 2.7e6
+    centre_frequency_hz: float = DEFAULT_CENTRE_FREQUENCY_HZ
 
 
 @dataclass(frozen=True)
@@ -253,11 +265,10 @@ def fine_apex(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, la
     patch is taken once more around that maximum.
     """
     cfg = search or ApexSearch()
-    wavelength = frame.sound_speed_m_s / cfg.centre_frequency_hz
     x0, z0 = lateral_m, axial_m
     for attempt in range(2):
-        reach = 1.5 * wavelength * math.hypot(x0, z0) / (frame.n_channels * frame.element_pitch_m)
-        half_x, half_z = max(cfg.fine_half_width_m[0], reach), cfg.fine_half_width_m[1]
+        half_x = lateral_half_window_m(frame, x0, z0, cfg.fine_half_width_m[0], cfg.centre_frequency_hz)
+        half_z = cfg.fine_half_width_m[1]
         lat = x0 + np.linspace(-half_x, half_x, cfg.fine_points[0])
         ax = z0 + np.linspace(-half_z, half_z, cfg.fine_points[1])
         p = patch(iq, frame, band, lat, ax)

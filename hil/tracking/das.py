@@ -43,7 +43,16 @@ import scipy.sparse
 
 from drivers.interfaces import ChannelFrame
 from hil.tracking.amplitude import DEFAULT_CENTRE_FREQUENCY_HZ, signal_amplitude
-from hil.tracking.coherent import Band, CoherentPatch, baseband, centroid, matched_band, patch
+from hil.tracking.coherent import (
+    MATCHED_FRACTIONAL_BANDWIDTH,
+    Band,
+    CoherentPatch,
+    baseband,
+    centroid,
+    lateral_half_window_m,
+    matched_band,
+    patch,
+)
 from hil.tracking.detection import Detection
 
 __all__ = ["DasConfig", "DasImage", "DelayAndSumDetector", "bench"]
@@ -61,7 +70,7 @@ class DasConfig:
     screen_points: tuple[int, int] = (9, 11)                       # (lateral, axial)
     refine_points: tuple[int, int] = (25, 31)                      # (lateral, axial)
     centre_frequency_hz: float = DEFAULT_CENTRE_FREQUENCY_HZ
-    fractional_bandwidth: float = 0.74        # of the matched band-pass before demodulation
+    fractional_bandwidth: float = MATCHED_FRACTIONAL_BANDWIDTH
     max_detections: int = 3
     max_candidates: int = 8                   # coarse peaks screened per frame, strongest first
     min_separation_m: float = 5e-3
@@ -248,12 +257,9 @@ class DelayAndSumDetector:
         points: tuple[int, int],
     ) -> CoherentPatch:
         """Coherent image of a window around a point; the lateral window follows the resolution."""
-        cfg, acq = self.config, t.acq
+        cfg = self.config
         n_x, n_z = points
-        wavelength = acq.sound_speed_m_s / cfg.centre_frequency_hz
-        aperture = acq.n_channels * acq.element_pitch_m
-        reach = 1.5 * wavelength * math.hypot(lateral_m, axial_m) / aperture   # coarsens with range
-        half_x = max(cfg.refine_half_width_m[0], reach)
+        half_x = lateral_half_window_m(frame, lateral_m, axial_m, cfg.refine_half_width_m[0], cfg.centre_frequency_hz)
         half_z = cfg.refine_half_width_m[1]
         lat = lateral_m + np.linspace(-half_x, half_x, n_x)
         ax = axial_m + np.linspace(-half_z, half_z, n_z)

@@ -1,5 +1,8 @@
 """`LearnedDetector`: the trained network as a `Detector`; and the "most proximal waveform" rule.
 
+With a waveform head in the weights file (`waveforms.py`), the network's peaks are placed by the
+beamformer and labelled and scored by the head; without one, they are reported as they are.
+
 Weights are checked against the `.sha256` beside them before they are loaded (a mismatch is an
 error, not a warning), and loaded with `weights_only=True`. Inference runs under
 `torch.inference_mode` on the CPU with a fixed thread count: 2 by default, or the environment's
@@ -63,6 +66,7 @@ class LearnedDetector:
         head = payload.get("waveform_head") if use_head else None
         self.head = WaveformHead(head) if isinstance(head, dict) else None
         self.min_probability = min_probability
+        # more network peaks when a second stage merges them (the head's, or the one being fitted)
         self.max_peaks = max_peaks if self.head is not None or not use_head else max_detections
         self.training = payload.get("training", {})
         self.name = name or str(payload.get("variant", self.config.variant))

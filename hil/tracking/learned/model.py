@@ -322,6 +322,19 @@ def _window_heat(padded_logits: npt.NDArray[np.floating], cls: npt.NDArray[np.in
     return heat
 
 
+def _class_mass(padded_logits: npt.NDArray[np.floating], rows: npt.NDArray[np.int64], cols: npt.NDArray[np.int64],
+                cfg: ModelConfig) -> npt.NDArray[np.float64]:
+    """(2, cells): each class's heat summed over the 3 x 3 cells around (row, col), over a perfect peak's, 0..1."""
+    mass = np.stack([_window_heat(padded_logits, np.full(rows.size, k), rows, cols).sum(axis=1) for k in (0, 1)])
+    clipped: npt.NDArray[np.float64] = np.clip(mass / target_mass(cfg), 0.0, 1.0)
+    return clipped
+
+
+def _padded_logits(out: torch.Tensor) -> npt.NDArray[np.floating]:
+    """The two class logits of an output (4, R, L), one -inf cell around (sigmoid 0 beyond the map)."""
+    return np.pad(out.detach().numpy()[:2], ((0, 0), (1, 1), (1, 1)), constant_values=-np.inf)
+
+
 def evidence_at(out: torch.Tensor, lateral_m: float, axial_m: float, sound_speed_m_s: float,
                 cfg: ModelConfig) -> tuple[float, float]:
     """(source, artifact) heat mass of the network output (4, R, L) at the anchor cell of an apex.
@@ -333,11 +346,8 @@ def evidence_at(out: torch.Tensor, lateral_m: float, axial_m: float, sound_speed
     i, j = math.floor(u), math.floor(v)
     if not (0 <= i < cfg.n_rows and 0 <= j < cfg.n_lateral):
         return 0.0, 0.0
-    rows, cols = np.meshgrid(np.arange(i - 1, i + 2), np.arange(j - 1, j + 2), indexing="ij")
-    ok = (rows >= 0) & (rows < cfg.n_rows) & (cols >= 0) & (cols < cfg.n_lateral)
-    logits = out.detach().numpy()[:2, rows[ok], cols[ok]].astype(np.float64)
-    mass = (1.0 / (1.0 + np.exp(-logits))).sum(axis=1) / target_mass(cfg)
-    return float(min(mass[0], 1.0)), float(min(mass[1], 1.0))
+    mass = _class_mass(_padded_logits(out), np.array([i]), np.array([j]), cfg)
+    return float(mass[0, 0]), float(mass[1, 0])
 
 
 def decode(out: torch.Tensor, sound_speed_m_s: float, cfg: ModelConfig, threshold: float = 0.3,
@@ -354,26 +364,24 @@ def decode(out: torch.Tensor, sound_speed_m_s: float, cfg: ModelConfig, threshol
     With `"peak"`, the peak probability. Strongest first, a candidate within `min_separation_m` of a
     stronger one (of either class: one waveform is one detection) is dropped.
     """
+    if not 0.0 < threshold < 1.0:
+        raise ValueError(f"threshold must lie in (0, 1), not {threshold}")
     o = np.ascontiguousarray(out.detach().numpy())
     # numpy, and only at the cells above the threshold: a dozen whole-map torch ops cost 2 ms
-    threshold_logit = math.log(threshold / (1.0 - threshold))
-    cand = np.argwhere(o[:2] > threshold_logit)
+    cand = np.argwhere(o[:2] > math.log(threshold / (1.0 - threshold)))
     if cand.size == 0:
         return []
-    padded = np.pad(o[:2], ((0, 0), (1, 1), (1, 1)), constant_values=-np.inf)
+    padded = _padded_logits(out)
     window = _window_heat(padded, cand[:, 0], cand[:, 1], cand[:, 2])
     keep = window[:, 4] >= window.max(axis=1)                  # 3 x 3 local maxima
     cand, window = cand[keep], window[keep]
     if cand.size == 0:
         return []
-    norm = target_mass(cfg)
-    scores = np.clip(window.sum(axis=1) / norm, 0.0, 1.0) if score_mode == "mass" else window[:, 4]
+    scores = np.clip(window.sum(axis=1) / target_mass(cfg), 0.0, 1.0) if score_mode == "mass" else window[:, 4]
     order = np.argsort(-scores, kind="stable")[: 4 * max_detections]
     cells, values = cand[order], scores[order]
     off = o[2:, cells[:, 1], cells[:, 2]]
-    evidence = np.stack([_window_heat(padded, np.full(len(cells), k), cells[:, 1], cells[:, 2]).sum(axis=1)
-                         for k in (0, 1)]) / norm                   # (2, candidates): both classes
-    np.clip(evidence, 0.0, 1.0, out=evidence)
+    evidence = _class_mass(padded, cells[:, 1], cells[:, 2], cfg)   # (2, candidates): both classes
     t = (cells[:, 1] + off[0]) * cfg.axial_stride / cfg.fs_hz
     x = cfg.lateral_range_m[0] + (cells[:, 2] + off[1]) * cfg.lateral_cell_m
     dx = x - _nearest_element(x, cfg)

@@ -9,7 +9,8 @@ alone writes the weights.
 
 The weights file is a `torch.save` dict read with `weights_only=True`:
 {"format": "hil-learned-v1", "variant", "config": ModelConfig.to_dict(), "state_dict",
-"training": {seed, epochs, steps, batch_size, lr, frames, final losses, wall_s, ...}}; beside it
+"training": {seed, epochs, steps, batch_size, lr, frames, final losses, wall_s, ...}}, to which
+`waveforms.fit_head` (the last step of `hil train`) adds "waveform_head"; beside it
 `<file>.sha256` holds "<hex digest>  <file name>" (the `sha256sum` format).
 """
 

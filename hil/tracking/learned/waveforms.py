@@ -34,7 +34,9 @@ import torch
 from torch import nn
 
 from drivers.interfaces import ChannelFrame
+from hil.tracking.amplitude import DEFAULT_CENTRE_FREQUENCY_HZ
 from hil.tracking.coherent import (
+    MATCHED_FRACTIONAL_BANDWIDTH,
     REFLECTION_SHIFTS_M,
     Apex,
     ApexSearch,
@@ -47,9 +49,7 @@ from hil.tracking.learned.model import ModelConfig, RawDetection, evidence_at
 
 __all__ = ["FEATURES", "Waveform", "WaveformHead", "fit_head", "locate_waveforms", "waveform_features"]
 
-CENTRE_FREQUENCY_HZ = 2.7e6
-FRACTIONAL_BANDWIDTH = 0.74
-ELEMENT_WIDTH_M = 0.25e-3
+ELEMENT_WIDTH_M = 0.25e-3         # P4-2v: the directivity the implied strength divides out
 SEARCH = ApexSearch()
 FEATURES = ("source_evidence", "artifact_evidence", "coherence", "relative_strength", "log_relative_strength",
             "depth_behind_strongest", "outside_aperture", "axial", "peaks_merged", "other_waveforms",
@@ -95,20 +95,20 @@ def _receive_gain(frame: ChannelFrame, lateral_m: float, axial_m: float) -> floa
     xe = (np.arange(n) - (n - 1) / 2) * frame.element_pitch_m
     dx = lateral_m - xe
     rho = np.maximum(np.hypot(dx, axial_m), 1e-6)
-    directivity = np.abs(np.sinc(ELEMENT_WIDTH_M * CENTRE_FREQUENCY_HZ / frame.sound_speed_m_s * dx / rho))
+    directivity = np.abs(np.sinc(ELEMENT_WIDTH_M * DEFAULT_CENTRE_FREQUENCY_HZ / frame.sound_speed_m_s * dx / rho))
     return float(np.sum(directivity * np.maximum(axial_m / rho, 0.0) / rho))
 
 
-def locate_waveforms(frame: ChannelFrame, peaks: list[RawDetection], out: torch.Tensor | None = None,
-                     cfg: ModelConfig | None = None) -> list[Waveform]:
+def locate_waveforms(frame: ChannelFrame, peaks: list[RawDetection], out: torch.Tensor,
+                     cfg: ModelConfig) -> list[Waveform]:
     """Network peaks (strongest first) -> waveforms placed by the beamformer, merged.
 
-    With the network output `out` (and its `cfg`), each waveform also gets the network's heat
-    at its final apex, which may differ from the peak that led there.
+    `out` is the network output the peaks came from (`cfg` its config): each waveform also gets
+    the network's heat at its final apex, which may not be where the peak that led there was.
     """
     if not peaks:
         return []
-    band = matched_band(frame.n_samples, frame.fs_hz, CENTRE_FREQUENCY_HZ, FRACTIONAL_BANDWIDTH)
+    band = matched_band(frame.n_samples, frame.fs_hz, DEFAULT_CENTRE_FREQUENCY_HZ, MATCHED_FRACTIONAL_BANDWIDTH)
     iq = baseband(frame, band)
     found: list[Waveform] = []
     for d in peaks:
@@ -131,8 +131,7 @@ def locate_waveforms(frame: ChannelFrame, peaks: list[RawDetection], out: torch.
         coh = reflection_coherence(iq, frame, band, w.apex.lateral_m, w.apex.axial_m)
         best = int(np.argmax(coh))
         w.reflection = (float(coh[best] - coh[0]), REFLECTION_SHIFTS_M[best])
-        if out is not None and cfg is not None:
-            w.apex_evidence = evidence_at(out, w.apex.lateral_m, w.apex.axial_m, frame.sound_speed_m_s, cfg)
+        w.apex_evidence = evidence_at(out, w.apex.lateral_m, w.apex.axial_m, frame.sound_speed_m_s, cfg)
     return found
 
 
