@@ -80,12 +80,16 @@ def baseband(frame: ChannelFrame, band: Band) -> npt.NDArray[np.complex64]:
     n = frame.n_samples
     spectrum = scipy.fft.rfft(frame.samples.astype(np.float32), axis=0, workers=1)
     spectrum *= band.weights[:, None]
-    shifted = np.zeros((n + 2, frame.n_channels), dtype=np.complex64)
+    shifted = np.empty((n + 2, frame.n_channels), dtype=np.complex64)
     k, m = band.carrier_bin, spectrum.shape[0]
-    # bins k..m-1 go to 0..m-1-k (positive baseband), bins 1..k-1 wrap to n-k+1..n-1
+    # bins k..m-1 go to 0..m-1-k (positive baseband), bins 1..k-1 wrap to n-k+1..n-1, the rest is zero
     shifted[: m - k] = spectrum[k:]
+    shifted[m - k : n - k + 1] = 0
     shifted[n - k + 1 : n] = spectrum[1:k]
-    shifted[:n] = scipy.fft.ifft(shifted[:n], axis=0, workers=1, overwrite_x=True)
+    shifted[n:] = 0
+    out = scipy.fft.ifft(shifted[:n], axis=0, workers=1, overwrite_x=True)
+    if not np.shares_memory(out, shifted):     # pocketfft works in place here; copying onto itself cost 0.5 ms
+        shifted[:n] = out
     return shifted
 
 
@@ -108,18 +112,23 @@ def _delayed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band,
     n_s, n_ch = frame.n_samples, frame.n_channels
     i0 = s.astype(np.int32)                                                   # floor where s >= 0
     frac = s - i0
-    i0[(s < 0) | (i0 >= n_s - 1)] = n_s                                       # the zero rows
-    idx = i0 * n_ch + np.arange(0, n_ch, element_step, dtype=np.int32)
+    if not (float(s.min()) >= 0.0 and int(i0.max()) < n_s - 1):              # (two reductions: cheaper)
+        i0[(s < 0) | (i0 >= n_s - 1)] = n_s                                   # the zero rows
+    idx = i0 * n_ch
+    idx += np.arange(0, n_ch, element_step, dtype=np.int32)
     flat = iq.reshape(-1)
-    a: npt.NDArray[np.complex64] = flat[idx]
-    b = flat[idx + n_ch]
+    a: npt.NDArray[np.complex64] = np.take(flat, idx)
+    idx += n_ch
+    b = np.take(flat, idx)
     b -= a
     b *= frac
     a += b                                                                    # baseband at s
     if not carrier:
         return a
     turns = s * np.float32(band.carrier_bin / n_s * _PHASE_TABLE_SIZE)
-    a *= _PHASE[turns.astype(np.int64) & (_PHASE_TABLE_SIZE - 1)]             # carrier back
+    k = turns.astype(np.int32)                                                # < 2^31 for any frame
+    k &= _PHASE_TABLE_SIZE - 1
+    a *= np.take(_PHASE, k)                                                   # carrier back
     return a
 
 

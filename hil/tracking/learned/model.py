@@ -198,9 +198,12 @@ def prepare_samples(
     if n_ch != cfg.n_channels:
         raise ValueError(f"the model expects {cfg.n_channels} channels, the frame has {n_ch}")
     x = samples.astype(np.float32, copy=False)
-    out = np.zeros((cfg.n_samples, n_ch), dtype=np.float32)
     shift = t0_s * fs_hz
-    if math.isclose(fs_hz, cfg.fs_hz, rel_tol=1e-9) and abs(shift - round(shift)) < 1e-6:
+    same_rate = math.isclose(fs_hz, cfg.fs_hz, rel_tol=1e-9)
+    if same_rate and n_s == cfg.n_samples and abs(shift) < 1e-6:
+        return x if x is not samples else x.copy()    # the model's own grid: nothing to move
+    out = np.zeros((cfg.n_samples, n_ch), dtype=np.float32)
+    if same_rate and abs(shift - round(shift)) < 1e-6:
         k = round(shift)              # frame sample j is model sample j + k
         lo, hi = max(0, k), min(cfg.n_samples, n_s + k)
         if hi > lo:
@@ -312,42 +315,48 @@ def target_mass(cfg: ModelConfig, window: tuple[int, int] = MASS_WINDOW) -> floa
 _NEIGHBOURS = np.array([(di, dj) for di in (-1, 0, 1) for dj in (-1, 0, 1)])    # 3 x 3, centre at 4
 
 
-def _window_heat(padded_logits: npt.NDArray[np.floating], cls: npt.NDArray[np.int64], rows: npt.NDArray[np.int64],
+def _window_heat(logits: npt.NDArray[np.floating], cls: npt.NDArray[np.int64], rows: npt.NDArray[np.int64],
                  cols: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
-    """Heat of the 3 x 3 cells around each (class, row, col): (cells, 9); zero beyond the map."""
-    r = rows[:, None] + 1 + _NEIGHBOURS[None, :, 0]
-    c = cols[:, None] + 1 + _NEIGHBOURS[None, :, 1]
-    logits = padded_logits[cls[:, None], r, c].astype(np.float64)
-    heat: npt.NDArray[np.float64] = 1.0 / (1.0 + np.exp(-logits))     # -inf padding -> 0
+    """Heat of the 3 x 3 cells around each (class, row, col) of logits (2, R, L): (cells, 9); zero beyond the map.
+
+    Indices are clipped and masked rather than the map padded: a padded copy of the map per call
+    cost more than the rest of the decode.
+    """
+    n_rows, n_cols = logits.shape[1:]
+    r = rows[:, None] + _NEIGHBOURS[None, :, 0]
+    c = cols[:, None] + _NEIGHBOURS[None, :, 1]
+    inside = (r >= 0) & (r < n_rows) & (c >= 0) & (c < n_cols)
+    values = logits[cls[:, None], np.clip(r, 0, n_rows - 1), np.clip(c, 0, n_cols - 1)].astype(np.float64)
+    heat: npt.NDArray[np.float64] = np.where(inside, 1.0 / (1.0 + np.exp(-values)), 0.0)
     return heat
 
 
-def _class_mass(padded_logits: npt.NDArray[np.floating], rows: npt.NDArray[np.int64], cols: npt.NDArray[np.int64],
+def _class_mass(logits: npt.NDArray[np.floating], rows: npt.NDArray[np.int64], cols: npt.NDArray[np.int64],
                 cfg: ModelConfig) -> npt.NDArray[np.float64]:
     """(2, cells): each class's heat summed over the 3 x 3 cells around (row, col), over a perfect peak's, 0..1."""
-    mass = np.stack([_window_heat(padded_logits, np.full(rows.size, k), rows, cols).sum(axis=1) for k in (0, 1)])
+    mass = np.stack([_window_heat(logits, np.full(rows.size, k), rows, cols).sum(axis=1) for k in (0, 1)])
     clipped: npt.NDArray[np.float64] = np.clip(mass / target_mass(cfg), 0.0, 1.0)
     return clipped
-
-
-def _padded_logits(out: torch.Tensor) -> npt.NDArray[np.floating]:
-    """The two class logits of an output (4, R, L), one -inf cell around (sigmoid 0 beyond the map)."""
-    return np.pad(out.detach().numpy()[:2], ((0, 0), (1, 1), (1, 1)), constant_values=-np.inf)
 
 
 def evidence_at(out: torch.Tensor, lateral_m: float, axial_m: float, sound_speed_m_s: float,
                 cfg: ModelConfig) -> tuple[float, float]:
     """(source, artifact) heat mass of the network output (4, R, L) at the anchor cell of an apex.
 
-    What the network says about a place, whether or not it made a peak there.
+    What the network says about a place, whether or not it made a peak there. Scalar arithmetic
+    and one 3 x 3 slice: asked a few times per frame, the vectorised path's overheads cost 0.2 ms.
     """
-    u = float(first_arrival_s(lateral_m, axial_m, sound_speed_m_s, cfg)) * cfg.fs_hz / cfg.axial_stride
+    n = cfg.n_channels
+    nearest = min(max(round(lateral_m / cfg.pitch_m + (n - 1) / 2), 0), n - 1)
+    dx = lateral_m - (nearest - (n - 1) / 2) * cfg.pitch_m
+    u = math.hypot(dx, axial_m) / sound_speed_m_s * cfg.fs_hz / cfg.axial_stride
     v = (lateral_m - cfg.lateral_range_m[0]) / cfg.lateral_cell_m
     i, j = math.floor(u), math.floor(v)
     if not (0 <= i < cfg.n_rows and 0 <= j < cfg.n_lateral):
         return 0.0, 0.0
-    mass = _class_mass(_padded_logits(out), np.array([i]), np.array([j]), cfg)
-    return float(mass[0, 0]), float(mass[1, 0])
+    window = out.detach().numpy()[:2, max(i - 1, 0) : i + 2, max(j - 1, 0) : j + 2].astype(np.float64)
+    heat = (1.0 / (1.0 + np.exp(-window))).sum(axis=(1, 2)) / target_mass(cfg)
+    return min(float(heat[0]), 1.0), min(float(heat[1]), 1.0)
 
 
 def decode(out: torch.Tensor, sound_speed_m_s: float, cfg: ModelConfig, threshold: float = 0.3,
@@ -366,13 +375,12 @@ def decode(out: torch.Tensor, sound_speed_m_s: float, cfg: ModelConfig, threshol
     """
     if not 0.0 < threshold < 1.0:
         raise ValueError(f"threshold must lie in (0, 1), not {threshold}")
-    o = np.ascontiguousarray(out.detach().numpy())
+    o = out.detach().numpy()
     # numpy, and only at the cells above the threshold: a dozen whole-map torch ops cost 2 ms
     cand = np.argwhere(o[:2] > math.log(threshold / (1.0 - threshold)))
     if cand.size == 0:
         return []
-    padded = _padded_logits(out)
-    window = _window_heat(padded, cand[:, 0], cand[:, 1], cand[:, 2])
+    window = _window_heat(o[:2], cand[:, 0], cand[:, 1], cand[:, 2])
     keep = window[:, 4] >= window.max(axis=1)                  # 3 x 3 local maxima
     cand, window = cand[keep], window[keep]
     if cand.size == 0:
@@ -381,7 +389,7 @@ def decode(out: torch.Tensor, sound_speed_m_s: float, cfg: ModelConfig, threshol
     order = np.argsort(-scores, kind="stable")[: 4 * max_detections]
     cells, values = cand[order], scores[order]
     off = o[2:, cells[:, 1], cells[:, 2]]
-    evidence = _class_mass(padded, cells[:, 1], cells[:, 2], cfg)   # (2, candidates): both classes
+    evidence = _class_mass(o[:2], cells[:, 1], cells[:, 2], cfg)   # (2, candidates): both classes
     t = (cells[:, 1] + off[0]) * cfg.axial_stride / cfg.fs_hz
     x = cfg.lateral_range_m[0] + (cells[:, 2] + off[1]) * cfg.lateral_cell_m
     dx = x - _nearest_element(x, cfg)
