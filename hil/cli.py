@@ -255,12 +255,13 @@ def train(
     checkpoint_every: Annotated[int, typer.Option(help="also write OUT.partial.pt every N steps")] = 0,
     head_frames: Annotated[int, typer.Option(help="held-out frames the waveform head is fitted on (0: none)")] = 8000,
     init: Annotated[Path | None, typer.Option(help="fine-tune: start from this weights file's network")] = None,
+    width: Annotated[int, typer.Option(help="channels of the network's temporal part (cost goes as width^2)")] = 128,
 ) -> None:
     """Train the learned detector (CUDA when available; DDP when launched by torchrun), then its waveform head."""
     from hil.tracking.learned.commands import train_command
 
     train_command(data, out, seed, epochs, batch_size, lr, max_frames, threads, checkpoint_every, console,
-                  _bad_input, head_frames, init)
+                  _bad_input, head_frames, init, width)
 
 
 @app.command()

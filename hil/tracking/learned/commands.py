@@ -42,7 +42,7 @@ def dataset_command(out: Path, frames: int, seed: int, variant: str, shard_frame
 
 def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: int, lr: float,
                   max_frames: int | None, threads: int, checkpoint_every: int, console: Console,
-                  bad_input: BadInput, head_frames: int = 0, init: Path | None = None) -> None:
+                  bad_input: BadInput, head_frames: int = 0, init: Path | None = None, width: int = 128) -> None:
     from hil.tracking.learned.dataset import load_manifest
     from hil.tracking.learned.train import TrainConfig, train
     from hil.tracking.learned.waveforms import fit_head
@@ -51,12 +51,12 @@ def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: i
         load_manifest(data)
     except ValueError as exc:
         raise bad_input(f"--data: {exc}") from None
-    if epochs <= 0 or batch_size < 1 or lr <= 0:
-        raise bad_input("--epochs, --batch-size and --lr must be positive")
+    if epochs <= 0 or batch_size < 1 or lr <= 0 or width < 1:
+        raise bad_input("--epochs, --batch-size, --lr and --width must be positive")
     if init is not None and not init.is_file():
         raise bad_input(f"--init: {init}: weights file not found")
     tc = TrainConfig(data, out, seed, epochs, batch_size, lr, max_frames=max_frames, threads=threads,
-                     checkpoint_every=checkpoint_every, init_weights=init)
+                     checkpoint_every=checkpoint_every, init_weights=init, width=width)
     with _progress(console) as bar:
         task = bar.add_task("training", total=None, info="")
 

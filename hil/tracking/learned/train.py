@@ -54,6 +54,7 @@ class TrainConfig:
     checkpoint_every: int = 0         # also write the weights every N steps (0: only at the end)
     crop_samples: int | None = 512    # train on time crops holding the labels (half the cost); None: whole
     init_weights: Path | None = None  # fine-tune: start from this weights file's network
+    width: int = 128                  # `ModelConfig.head_width`, the temporal part: its cost goes as width^2
 
 
 @dataclass
@@ -175,7 +176,7 @@ def train(tc: TrainConfig, progress: Callable[[int, int, float], None] | None = 
         raise ValueError(f"{tc.data}: {n_frames} frames, fewer than one batch of {tc.batch_size}")
     first = shards[0]
     cfg = ModelConfig(n_channels=first.channel_data.shape[2], n_samples=first.channel_data.shape[1],
-                      fs_hz=first.fs_hz, pitch_m=first.element_pitch_m, variant=variant)
+                      fs_hz=first.fs_hz, pitch_m=first.element_pitch_m, variant=variant, head_width=tc.width)
     offsets = np.cumsum([0] + [s.n_frames for s in shards])
     net = PANet(cfg)
     if tc.init_weights is not None:
@@ -255,6 +256,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--max-frames", type=int, default=None)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--init", type=Path, default=None, help="fine-tune from this weights file")
+    p.add_argument("--width", type=int, default=128, help="channels of the network's temporal part")
     p.add_argument("--head-frames", type=int, default=8000, help="held-out frames for the waveform head (0: none)")
     p.add_argument("--head-only", action="store_true", help="only (re)fit the waveform head of --out")
     a = p.parse_args(argv)
@@ -267,7 +269,7 @@ def main(argv: list[str] | None = None) -> None:
     if a.data is None:
         p.error("--data is required (unless --head-only)")
     res = train(TrainConfig(a.data, a.out, a.seed, a.epochs, a.batch_size, a.lr, max_frames=a.max_frames,
-                            threads=a.threads, init_weights=a.init),
+                            threads=a.threads, init_weights=a.init, width=a.width),
                 progress=lambda s, n, v: print(f"step {s}/{n} loss {v:.4f}") if s % 50 == 0 or s == n else None)
     if res is not None:
         print(f"wrote {res.out} sha256 {res.sha256} in {res.wall_s:.1f} s")
