@@ -37,28 +37,8 @@ class SimWorld:
 
     def scene(self, pulse_id: int, t_ns: int) -> tuple[list[Absorber], float]:
         """The absorbers lit by pulse `pulse_id`, and that frame's channel SNR (dB)."""
-        s = self.settings
         rng = np.random.default_rng([self.seed, pulse_id, 1])
-        x, y, z = self.truth_in_probe(t_ns)
-        tip = Sphere(x, z, s.tip_diameter_mm / 1000.0, float(rng.uniform(*s.tip_amplitude)), elevation_m=y)
-        absorbers: list[Absorber] = [tip]
-        art = s.reflection_artifacts
-        for _ in range(int(rng.integers(art.count[0], art.count[1] + 1))):
-            bright = rng.random() < art.bright_fraction
-            amplitude = float(rng.uniform(*(art.bright_amplitude if bright else art.amplitude)))
-            distance = float(rng.uniform(1e-3, 15e-3))
-            angle = float(rng.uniform(0.0, 2.0 * math.pi))
-            absorbers.append(ReflectionArtifact.from_reflector(
-                tip, x + distance * math.cos(angle), max(z + distance * math.sin(angle), 5e-3), amplitude, y))
-        clutter = s.clutter
-        for _ in range(int(rng.integers(clutter.count[0], clutter.count[1] + 1))):
-            above_m = float(rng.uniform(*clutter.depth_above_tip_mm)) / 1000.0
-            absorbers.append(Sphere(
-                x + float(rng.uniform(-5e-3, 5e-3)), max(z - above_m, 3e-3), s.tip_diameter_mm / 1000.0,
-                float(rng.uniform(*clutter.amplitude)), elevation_m=y, kind="clutter",
-            ))
-        snr_db = float(rng.uniform(*s.channel_snr_db))
-        return absorbers, snr_db
+        return scene_around_tip(self.settings, self.truth_in_probe(t_ns), rng)
 
     def render_frame(self, pulse_id: int, t_ns: int) -> ChannelFrame:
         absorbers, snr_db = self.scene(pulse_id, t_ns)
@@ -71,3 +51,33 @@ class SimWorld:
             element_pitch_m=g.pitch_m, t0_s=0.0, frame_counter=0, pulse_id=pulse_id,
             t_ns=t_ns - self.scanner_lag_ns,
         )
+
+
+def scene_around_tip(settings: SimSettings, tip_in_probe_m: tuple[float, float, float],
+                     rng: np.random.Generator) -> tuple[list[Absorber], float]:
+    """The tip at a probe-frame position, the rig's reflection artifacts and clutter around it, an SNR.
+
+    What `SimWorld.scene` draws for each pulse; apart so that frames of the rig's world can be
+    made at any tip position without a robot (`scripts/sweep_frames.py`).
+    """
+    s = settings
+    x, y, z = tip_in_probe_m
+    tip = Sphere(x, z, s.tip_diameter_mm / 1000.0, float(rng.uniform(*s.tip_amplitude)), elevation_m=y)
+    absorbers: list[Absorber] = [tip]
+    art = s.reflection_artifacts
+    for _ in range(int(rng.integers(art.count[0], art.count[1] + 1))):
+        bright = rng.random() < art.bright_fraction
+        amplitude = float(rng.uniform(*(art.bright_amplitude if bright else art.amplitude)))
+        distance = float(rng.uniform(1e-3, 15e-3))
+        angle = float(rng.uniform(0.0, 2.0 * math.pi))
+        absorbers.append(ReflectionArtifact.from_reflector(
+            tip, x + distance * math.cos(angle), max(z + distance * math.sin(angle), 5e-3), amplitude, y))
+    clutter = s.clutter
+    for _ in range(int(rng.integers(clutter.count[0], clutter.count[1] + 1))):
+        above_m = float(rng.uniform(*clutter.depth_above_tip_mm)) / 1000.0
+        absorbers.append(Sphere(
+            x + float(rng.uniform(-5e-3, 5e-3)), max(z - above_m, 3e-3), s.tip_diameter_mm / 1000.0,
+            float(rng.uniform(*clutter.amplitude)), elevation_m=y, kind="clutter",
+        ))
+    snr_db = float(rng.uniform(*s.channel_snr_db))
+    return absorbers, snr_db
