@@ -26,7 +26,16 @@ from hil.tracking.learned.dataset import (
     write_dataset,
 )
 from hil.tracking.learned.detector import MODELS_DIR, LearnedDetector, ProximalRule
-from hil.tracking.learned.model import ModelConfig, decode, encode_targets, evidence_at, prepare_samples
+from hil.tracking.learned.model import (
+    ModelConfig,
+    PANet,
+    decode,
+    encode_targets,
+    evidence_at,
+    fold_batch_norms,
+    prepare_samples,
+    temporal_as_2d,
+)
 from hil.tracking.learned.train import TrainConfig, train
 from hil.tracking.learned.waveforms import FEATURES, WaveformHead, fit_head, locate_waveforms
 from hil.tracking.registry import DETECTORS
@@ -333,3 +342,26 @@ def test_decode_refuses_a_threshold_outside_0_1() -> None:
         with pytest.raises(ValueError, match="threshold"):
             decode(out, 1540.0, ModelConfig(), threshold=bad)
     assert decode(out, 1540.0, ModelConfig(), threshold=0.6) == []       # heat 0.5 everywhere: below it
+
+
+def test_inference_graph_gives_the_training_graph_outputs() -> None:
+    """Folded batch norms and the 2-D temporal layers change the arithmetic's order, not its result."""
+    torch.manual_seed(3)
+    net = PANet(ModelConfig(head_width=32))
+    with torch.no_grad():                                  # batch-norm statistics that are not the identity
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm1d | torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+    net.eval()
+    x = torch.from_numpy(_fixed_frames()[0][0].samples.astype(np.float32))[None, None]
+    with torch.inference_mode():
+        reference = net(x)
+    with pytest.raises(ValueError, match="fold_batch_norms"):
+        temporal_as_2d(net)
+    temporal_as_2d(fold_batch_norms(net))
+    assert net.temporal_2d
+    with torch.inference_mode():
+        fast = net(x)
+    assert fast.shape == reference.shape
+    assert torch.allclose(fast, reference, atol=1e-4, rtol=1e-4)

@@ -26,7 +26,15 @@ import torch
 from drivers.interfaces import ChannelFrame
 from hil.tracking.amplitude import signal_amplitude
 from hil.tracking.detection import Detection, DetectionLabel, Detector
-from hil.tracking.learned.model import ModelConfig, PANet, RawDetection, decode, fold_batch_norms, prepare_samples
+from hil.tracking.learned.model import (
+    ModelConfig,
+    PANet,
+    RawDetection,
+    decode,
+    fold_batch_norms,
+    prepare_samples,
+    temporal_as_2d,
+)
 from hil.tracking.learned.waveforms import WaveformHead, locate_waveforms, waveform_features
 
 __all__ = ["MODELS_DIR", "LearnedDetector", "ProximalRule", "bench_inference", "default_weights"]
@@ -78,6 +86,7 @@ class LearnedDetector:
         model.load_state_dict(payload["state_dict"])
         model.eval()
         fold_batch_norms(model)           # inference only: about 15 % of the network's time
+        temporal_as_2d(model)             # inference only: 10-15 % more
         self.model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self._lock = threading.Lock()
 
