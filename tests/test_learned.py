@@ -326,6 +326,25 @@ def test_evidence_at_reads_the_network_where_the_source_is() -> None:
     assert evidence_at(out, 0.0, 1.0, 1540.0, det.config) == (0.0, 0.0)        # off the grid
 
 
+def test_evidence_at_agrees_with_the_decodes_vectorised_heat_mass() -> None:
+    """evidence_at is a scalar fast path; it must read the same cell and mass as decode's helpers."""
+    from hil.tracking.learned.model import _class_mass, first_arrival_s
+
+    det = LearnedDetector(SHIPPED)
+    cfg = det.config
+    out, _ = det.network(_frame([Sphere(-6e-3, 35e-3, 1.5e-3, 1.0), Sphere(30e-3, 70e-3, 1.5e-3, 0.8)], snr_db=0.0))
+    rng = np.random.default_rng(8)
+    for x, z, c in zip(rng.uniform(-0.08, 0.08, 400), rng.uniform(0.0, 0.12, 400), rng.uniform(1440, 1640, 400),
+                       strict=True):
+        i = math.floor(float(first_arrival_s(x, z, c, cfg)) * cfg.fs_hz / cfg.axial_stride)
+        j = math.floor((x - cfg.lateral_range_m[0]) / cfg.lateral_cell_m)
+        if 0 <= i < cfg.n_rows and 0 <= j < cfg.n_lateral:
+            expected = tuple(_class_mass(out.numpy()[:2], np.array([i]), np.array([j]), cfg)[:, 0])
+        else:
+            expected = (0.0, 0.0)
+        assert evidence_at(out, x, z, c, cfg) == pytest.approx(expected, abs=1e-12)
+
+
 def test_fit_head_refuses_a_network_that_finds_nothing(tmp_path: Path) -> None:
     write_dataset(tmp_path / "d", 16, seed=4)
     result = train(TrainConfig(tmp_path / "d", tmp_path / "m.pt", epochs=1.0, batch_size=8, threads=1))
@@ -365,3 +384,22 @@ def test_inference_graph_gives_the_training_graph_outputs() -> None:
         fast = net(x)
     assert fast.shape == reference.shape
     assert torch.allclose(fast, reference, atol=1e-4, rtol=1e-4)
+
+
+def test_sweep_frames_script_counts_the_frames_where_the_tip_is_lost() -> None:
+    import re
+    import subprocess
+    import sys
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "sweep_frames.py"
+
+    def lost(*extra: str) -> tuple[int, int]:
+        done = subprocess.run([sys.executable, str(script), "--frames", "24", "--chunk", "10", "--seed", "4", *extra],
+                              capture_output=True, text=True, check=True)
+        m = re.search(r"lost the tip in (\d+) of (\d+) frames", done.stdout)
+        assert m is not None, done.stdout
+        return int(m.group(1)), int(m.group(2))
+
+    assert lost("--miss-mm", "1e-9") == (24, 24)         # no estimate is within a nanometre of the truth
+    n_lost, n = lost()
+    assert n == 24 and n_lost <= 2                       # the detector keeps the tip on nearly every frame

@@ -86,7 +86,7 @@ class LearnedDetector:
         model.load_state_dict(payload["state_dict"])
         model.eval()
         fold_batch_norms(model)           # inference only: about 15 % of the network's time
-        temporal_as_2d(model)             # inference only: 10-15 % more
+        temporal_as_2d(model)             # inference only: 2-14 % more
         self.model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self._lock = threading.Lock()
 

@@ -175,8 +175,8 @@ def _upsample(z: torch.Tensor, n: int) -> torch.Tensor:
 def temporal_as_2d(model: PANet) -> PANet:
     """Run the temporal part's 1-D convolutions as (1 x k) 2-D ones on channels-last tensors, in place.
 
-    Inference only, after `fold_batch_norms`: oneDNN's 2-D channels-last path is 10-15 % faster on
-    this network than its 1-D one, and the strided 1-D convolutions fall back to a slow path. The
+    Inference only, after `fold_batch_norms`: oneDNN's 2-D channels-last path took 2-14 % off this
+    network in A/B runs here, and the strided 1-D convolutions fall back to a slow path. The
     same arithmetic; outputs differ from the 1-D path by float rounding (under 1e-5 in the logits).
     """
     def as_2d(conv: nn.Conv1d) -> nn.Conv2d:
