@@ -93,6 +93,14 @@ def baseband(frame: ChannelFrame, band: Band) -> npt.NDArray[np.complex64]:
     return shifted
 
 
+@functools.lru_cache(maxsize=32)
+def _unit_grid(n: int) -> npt.NDArray[np.float64]:
+    """n points from -1 to 1: grids are scaled from it (np.linspace's own overhead, 20 us a call, added up)."""
+    grid = np.linspace(-1.0, 1.0, n)
+    grid.setflags(write=False)
+    return grid
+
+
 def lateral_half_window_m(frame: ChannelFrame, lateral_m: float, axial_m: float, at_least_m: float,
                           centre_frequency_hz: float = DEFAULT_CENTRE_FREQUENCY_HZ) -> float:
     """Half-width of a fine patch around a point: 1.5 lateral resolutions there (it coarsens with range)."""
@@ -111,7 +119,7 @@ def _delayed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band,
     """Per element, the baseband at delay `s` (samples, last axis = element), carrier restored."""
     n_s, n_ch = frame.n_samples, frame.n_channels
     i0 = s.astype(np.int32)                                                   # floor where s >= 0
-    frac = s - i0
+    frac = s - i0.astype(np.float32)                                          # exact, and keeps b *= frac in float32
     if not (float(s.min()) >= 0.0 and int(i0.max()) < n_s - 1):              # (two reductions: cheaper)
         i0[(s < 0) | (i0 >= n_s - 1)] = n_s                                   # the zero rows
     idx = i0 * n_ch
@@ -250,7 +258,7 @@ def arc_search(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, r
     n_arc = max(3, math.ceil((hi - lo) * radius / cfg.arc_step_m) + 1)
     n_rad = 2 * round(cfg.radial_m / cfg.radial_step_m) + 1
     phi = np.linspace(lo, hi, n_arc)
-    r = radius + np.linspace(-cfg.radial_m, cfg.radial_m, n_rad)
+    r = radius + cfg.radial_m * _unit_grid(n_rad)
     xs = edge + side * r[:, None] * np.sin(phi)[None, :]
     zs = r[:, None] * np.cos(phi)[None, :]
     mag = beamform_points(iq, frame, band, xs, zs, coherent=False, element_step=cfg.element_step)
@@ -278,8 +286,8 @@ def fine_apex(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, la
     for attempt in range(2):
         half_x = lateral_half_window_m(frame, x0, z0, cfg.fine_half_width_m[0], cfg.centre_frequency_hz)
         half_z = cfg.fine_half_width_m[1]
-        lat = x0 + np.linspace(-half_x, half_x, cfg.fine_points[0])
-        ax = z0 + np.linspace(-half_z, half_z, cfg.fine_points[1])
+        lat = x0 + half_x * _unit_grid(cfg.fine_points[0])
+        ax = z0 + half_z * _unit_grid(cfg.fine_points[1])
         p = patch(iq, frame, band, lat, ax)
         iz, ix = np.unravel_index(int(np.argmax(p.image)), p.image.shape)
         mx, mz = float(lat[ix]), float(p.axial_m[iz])
@@ -338,7 +346,7 @@ def reflection_coherence(iq: npt.NDArray[np.complex64], frame: ChannelFrame, ban
     """
     xe = _element_lateral_m(frame)
     s = np.asarray(shifts_m, dtype=np.float32)[:, None, None]
-    dz = np.linspace(-axial_slack_m, axial_slack_m, 5).astype(np.float32)[None, :, None]
+    dz = (axial_slack_m * _unit_grid(5)).astype(np.float32)[None, :, None]
     depth = np.maximum(np.float32(axial_m) + dz - s, np.float32(1e-4))
     path = np.sqrt(np.square(np.float32(lateral_m) - xe)[None, None, :] + np.square(depth)) + s
     delay = path * np.float32(frame.fs_hz / frame.sound_speed_m_s) - np.float32(frame.t0_s * frame.fs_hz)

@@ -366,7 +366,9 @@ def _window_heat(logits: npt.NDArray[np.floating], cls: npt.NDArray[np.int64], r
     r = rows[:, None] + _NEIGHBOURS[None, :, 0]
     c = cols[:, None] + _NEIGHBOURS[None, :, 1]
     inside = (r >= 0) & (r < n_rows) & (c >= 0) & (c < n_cols)
-    values = logits[cls[:, None], np.clip(r, 0, n_rows - 1), np.clip(c, 0, n_cols - 1)].astype(np.float64)
+    # np.minimum / np.maximum: np.clip's wrapper cost more than the indexing here
+    values = logits[cls[:, None], np.minimum(np.maximum(r, 0), n_rows - 1),
+                    np.minimum(np.maximum(c, 0), n_cols - 1)].astype(np.float64)
     heat: npt.NDArray[np.float64] = np.where(inside, 1.0 / (1.0 + np.exp(-values)), 0.0)
     return heat
 
@@ -417,9 +419,11 @@ def decode(out: torch.Tensor, sound_speed_m_s: float, cfg: ModelConfig, threshol
         raise ValueError(f"threshold must lie in (0, 1), not {threshold}")
     o = out.detach().numpy()
     # numpy, and only at the cells above the threshold: a dozen whole-map torch ops cost 2 ms
-    cand = np.argwhere(o[:2] > math.log(threshold / (1.0 - threshold)))
-    if cand.size == 0:
+    above = np.flatnonzero(o[:2] > math.log(threshold / (1.0 - threshold)))   # 1-D: 5 x faster than argwhere
+    if above.size == 0:
         return []
+    cls, cell = np.divmod(above, o.shape[1] * o.shape[2])
+    cand = np.stack([cls, *np.divmod(cell, o.shape[2])], axis=1)               # (class, row, col), C order
     window = _window_heat(o[:2], cand[:, 0], cand[:, 1], cand[:, 2])
     keep = window[:, 4] >= window.max(axis=1)                  # 3 x 3 local maxima
     cand, window = cand[keep], window[keep]
