@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 from drivers.interfaces import ChannelFrame
 from hil.cli import app
 from hil.config import SelectionSpec
-from hil.tracking.coherent import REFLECTION_SHIFTS_M, baseband, matched_band, refine_apex, reflection_coherence
+from hil.tracking.coherent import REFLECTION_SHIFTS_M, Apex, baseband, matched_band, refine_apex, reflection_coherence
 from hil.tracking.detection import Detection
 from hil.tracking.learned.dataset import (
     CLASS_ARTIFACT,
@@ -37,7 +37,7 @@ from hil.tracking.learned.model import (
     temporal_as_2d,
 )
 from hil.tracking.learned.train import TrainConfig, train
-from hil.tracking.learned.waveforms import FEATURES, WaveformHead, fit_head, locate_waveforms
+from hil.tracking.learned.waveforms import FEATURES, Waveform, WaveformHead, _targets, fit_head, locate_waveforms
 from hil.tracking.registry import DETECTORS
 from hil.tracking.selection import select_tip
 from sim_backends.acoustics import ProbeGeometry, ReflectionArtifact, Sphere, render_frame
@@ -297,6 +297,16 @@ def test_locate_waveforms_merges_the_networks_ridge_into_one_waveform() -> None:
     focused = [w for w in waves if w.apex.coherence > 0.8]
     assert len(focused) == 1 and sum(w.peaks for w in waves) <= len(peaks)
     assert math.hypot(focused[0].apex.lateral_m - x, focused[0].apex.axial_m - z) < 0.5e-3
+
+
+def test_head_targets_give_a_source_precedence_over_a_nearer_artifact() -> None:
+    """A waveform within 2 mm of the source has found it, even when a reflection's apex is nearer."""
+    def wave(x_mm: float, z_mm: float) -> Waveform:
+        return Waveform(Apex(x_mm * 1e-3, z_mm * 1e-3, 0.9, 1.0), (0.0, 0.0), 0.0, [0.5, 0.5], 1)
+
+    labels = [(CLASS_SOURCE, 0.0, 40e-3), (CLASS_ARTIFACT, 1e-3, 40.5e-3)]
+    waves = [wave(0.9, 40.4), wave(2.5, 40.5), wave(10.0, 40.0), wave(-1.0, 40.0)]
+    assert _targets(labels, waves, 2e-3) == [CLASS_SOURCE, CLASS_ARTIFACT, 2, CLASS_SOURCE]
 
 
 def test_waveform_head_refuses_other_features() -> None:

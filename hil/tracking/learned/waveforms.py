@@ -201,15 +201,19 @@ class WaveformHead:
 
 
 def _targets(frame_labels: list[tuple[int, float, float]], waveforms: list[Waveform], match_m: float) -> list[int]:
-    """Per waveform: the class of the nearest label within `match_m`, else 2 (nothing)."""
+    """Per waveform: 0 (source) when a source label lies within `match_m`, else 1 (artifact) when an
+    artifact's does, else 2 (nothing).
+
+    A source takes precedence over a nearer artifact: a reflection whose apex falls within a few
+    millimetres of its source merges with the source's waveform, and a detection there has found
+    the source. That is how the evaluation scores it too (an artifact is chosen as the tip only
+    when the tip is not also within `match_mm` of the source).
+    """
     out = []
     for w in waveforms:
-        best, dist = 2, match_m
-        for cls, x, z in frame_labels:
-            d = math.hypot(w.apex.lateral_m - x, w.apex.axial_m - z)
-            if d <= dist:
-                best, dist = cls, d
-        out.append(best)
+        near = {cls for cls, x, z in frame_labels
+                if math.hypot(w.apex.lateral_m - x, w.apex.axial_m - z) <= match_m}
+        out.append(0 if 0 in near else 1 if 1 in near else 2)
     return out
 
 
