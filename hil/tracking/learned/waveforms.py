@@ -213,7 +213,7 @@ def _targets(frame_labels: list[tuple[int, float, float]], waveforms: list[Wavef
     for w in waveforms:
         near = {cls for cls, x, z in frame_labels
                 if math.hypot(w.apex.lateral_m - x, w.apex.axial_m - z) <= match_m}
-        out.append(0 if 0 in near else 1 if 1 in near else 2)
+        out.append(0 if 0 in near else 1 if 1 in near else 2)        # the indices of CLASSES
     return out
 
 
