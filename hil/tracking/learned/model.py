@@ -149,9 +149,12 @@ class PANet(nn.Module):
         y = self.stem(x / scale).contiguous(memory_format=torch.channels_last)
         y = self.lateral(y)                               # (B, w2, rows, 8)
         b, c, r, w = y.shape
-        y = y.permute(0, 1, 3, 2).reshape(b, c * w, r)
-        if self.temporal_2d:                              # (B, C, 1, rows), channels-last
-            y = y[:, :, None, :].contiguous(memory_format=torch.channels_last)
+        if self.temporal_2d:
+            # (B, 8 * w2, 1, rows) channels-last, channels ordered (element group, filter): a view of
+            # the channels-last output, no copy; `temporal_as_2d` reordered the fold's inputs to match
+            y = y.permute(0, 2, 3, 1).reshape(b, r, w * c).transpose(1, 2)[:, :, None, :]
+        else:                                             # (B, w2 * 8, rows), ordered (filter, group)
+            y = y.permute(0, 1, 3, 2).reshape(b, c * w, r)
         y = self.fold(y)
         y = self.local(y)
         skips = [y]
@@ -176,14 +179,23 @@ def temporal_as_2d(model: PANet) -> PANet:
     """Run the temporal part's 1-D convolutions as (1 x k) 2-D ones on channels-last tensors, in place.
 
     Inference only, after `fold_batch_norms`: oneDNN's 2-D channels-last path took 2-14 % off this
-    network in A/B runs here, and the strided 1-D convolutions fall back to a slow path. The
-    same arithmetic; outputs differ from the 1-D path by float rounding (under 1e-5 in the logits).
+    network in A/B runs here, and the strided 1-D convolutions fall back to a slow path. The fold's
+    input channels are reordered to (element group, filter), so that its input is a view of the
+    lateral stage's channels-last output: two copies fewer, 7-10 % off the network in same-process
+    A/B runs. The same arithmetic; outputs differ from the 1-D path by float rounding (under 1e-5
+    in the logits).
     """
-    def as_2d(conv: nn.Conv1d) -> nn.Conv2d:
+    w2, groups = model.cfg.widths[1], model.cfg.n_channels // 8
+    # the fold's input channel k in the 2-D layout (group g, filter f: k = g * w2 + f) is channel
+    # f * groups + g of the 1-D layout
+    fold_order = (torch.arange(w2)[None, :] * groups + torch.arange(groups)[:, None]).reshape(-1)
+
+    def as_2d(conv: nn.Conv1d, input_order: torch.Tensor | None = None) -> nn.Conv2d:
         out = nn.Conv2d(conv.in_channels, conv.out_channels, (1, conv.kernel_size[0]), stride=(1, conv.stride[0]),
                         padding=(0, int(conv.padding[0])), bias=conv.bias is not None)
+        weight = conv.weight if input_order is None else conv.weight[:, input_order]
         with torch.no_grad():
-            out.weight.copy_(conv.weight[:, :, None, :])
+            out.weight.copy_(weight[:, :, None, :])
             if conv.bias is not None and out.bias is not None:
                 out.bias.copy_(conv.bias)
         converted: nn.Conv2d = out.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
@@ -195,7 +207,7 @@ def temporal_as_2d(model: PANet) -> PANet:
         assert isinstance(seq, nn.Sequential)
         for k, layer in enumerate(seq):
             if isinstance(layer, nn.Conv1d):
-                seq[k] = as_2d(layer)
+                seq[k] = as_2d(layer, fold_order if seq is model.fold else None)
     model.head = as_2d(model.head)  # type: ignore[assignment]
     model.temporal_2d = True
     return model
