@@ -309,6 +309,15 @@ def test_head_targets_give_a_source_precedence_over_a_nearer_artifact() -> None:
     assert _targets(labels, waves, 2e-3) == [CLASS_SOURCE, CLASS_ARTIFACT, 2, CLASS_SOURCE]
 
 
+def test_detect_with_the_baseband_on_a_second_thread_equals_the_serial_path() -> None:
+    det = LearnedDetector(SHIPPED)
+    frames, _ = _fixed_frames()
+    for frame in frames:
+        out, found = det.network(frame)
+        assert det.detect(frame) == det._detect_with_head(frame, found, out)     # iq computed in place
+    assert det._side is not None
+
+
 def test_waveform_head_refuses_other_features() -> None:
     with pytest.raises(ValueError, match="features"):
         WaveformHead({"features": ["coherence"], "mean": [0.0], "std": [1.0], "hidden": 4, "members": []})

@@ -5,9 +5,11 @@ beamformer and labelled and scored by the head; without one, they are reported a
 
 Weights are checked against the `.sha256` beside them before they are loaded (a mismatch is an
 error, not a warning), and loaded with `weights_only=True`. Inference runs under
-`torch.inference_mode` on the CPU with a fixed thread count: 2 by default, or the environment's
-`HIL_TORCH_THREADS` (on a machine whose cores are oversubscribed, 1 is several times faster than
-2: oneDNN's threads wait on each other).
+`torch.inference_mode` on the CPU with one torch thread (or the environment's `HIL_TORCH_THREADS`),
+while a second thread computes the frame's baseband for the placement: on this 2-core machine that
+was faster and steadier than the network on two threads (8 interleaved rounds of 200 frames:
+median 4.51 ms against 5.2 ms, and 7 of 8 rounds within 4.44-4.62 ms). oneDNN's threads wait on
+each other whenever the host takes one of the cores away.
 """
 
 from __future__ import annotations
@@ -18,13 +20,16 @@ import os
 import statistics
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
 from drivers.interfaces import ChannelFrame
 from hil.tracking.amplitude import signal_amplitude
+from hil.tracking.coherent import baseband
 from hil.tracking.detection import Detection, DetectionLabel, Detector
 from hil.tracking.learned.model import (
     ModelConfig,
@@ -35,7 +40,7 @@ from hil.tracking.learned.model import (
     prepare_samples,
     temporal_as_2d,
 )
-from hil.tracking.learned.waveforms import WaveformHead, locate_waveforms, waveform_features
+from hil.tracking.learned.waveforms import WaveformHead, locate_waveforms, placement_band, waveform_features
 
 __all__ = ["MODELS_DIR", "LearnedDetector", "ProximalRule", "bench_inference", "default_weights"]
 
@@ -81,7 +86,7 @@ class LearnedDetector:
         self.weights_path = path
         self.threshold = threshold
         self.max_detections = max_detections
-        torch.set_num_threads(threads if threads is not None else int(os.environ.get("HIL_TORCH_THREADS", "2")))
+        torch.set_num_threads(threads if threads is not None else int(os.environ.get("HIL_TORCH_THREADS", "1")))
         model = PANet(self.config)
         model.load_state_dict(payload["state_dict"])
         model.eval()
@@ -89,6 +94,7 @@ class LearnedDetector:
         temporal_as_2d(model)             # inference only: 2-14 % more
         self.model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self._lock = threading.Lock()
+        self._side: ThreadPoolExecutor | None = None     # the baseband's thread, started on first use
 
     def raw(self, frame: ChannelFrame) -> torch.Tensor:
         """The network's output (4, rows, lateral) for one frame."""
@@ -106,18 +112,23 @@ class LearnedDetector:
         return self.network(frame)[1]
 
     def detect(self, frame: ChannelFrame) -> list[Detection]:
-        out, found = self.network(frame)
         if self.head is not None:
-            return self._detect_with_head(frame, found, out)
+            if self._side is None:
+                self._side = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hil-baseband")
+            iq = self._side.submit(baseband, frame, placement_band(frame))   # FFTs release the GIL
+            out, found = self.network(frame)
+            return self._detect_with_head(frame, found, out, iq.result() if found else None)
+        out, found = self.network(frame)
         return [
             Detection(_LABELS[d.cls], d.lateral_m, d.axial_m, min(max(d.score, 0.0), 1.0),
                       signal_amplitude(frame, d.lateral_m, d.axial_m))
             for d in found
         ]
 
-    def _detect_with_head(self, frame: ChannelFrame, peaks: list[RawDetection], out: torch.Tensor) -> list[Detection]:
+    def _detect_with_head(self, frame: ChannelFrame, peaks: list[RawDetection], out: torch.Tensor,
+                          iq: npt.NDArray[np.complex64] | None = None) -> list[Detection]:
         assert self.head is not None
-        waves = locate_waveforms(frame, peaks, out, self.config)
+        waves = locate_waveforms(frame, peaks, out, self.config, iq)
         probs = self.head.probabilities(waveform_features(frame, waves))
         found = []
         for w, p in zip(waves, probs, strict=True):
@@ -153,10 +164,11 @@ class ProximalRule:
 
 
 def bench_inference(detector_names: tuple[str, ...] = ("amplitude_aware", "das"), n_frames: int = 200,
-                    seed: int = 0, threads: int = 2) -> dict[str, dict[str, float]]:
+                    seed: int = 0, threads: int = 1) -> dict[str, dict[str, float]]:
     """ms per frame (median, p95) of each detector's `detect` on Table I frames (64 x 1024), same run.
 
-    For a learned detector also the network alone (batch 1, `inference_mode`, `threads` threads).
+    The learned detectors run with `threads` torch threads (with 1, as by default, their baseband
+    runs on a second thread meanwhile); for them also the network alone (batch 1, `inference_mode`).
     """
     from hil.tracking.registry import make_detector
     from sim_backends.acoustics import ProbeGeometry, random_scene, render_frames
@@ -171,6 +183,7 @@ def bench_inference(detector_names: tuple[str, ...] = ("amplitude_aware", "das")
     figures: dict[str, dict[str, float]] = {}
     for name in detector_names:
         det = make_detector(name)
+        torch.set_num_threads(threads)          # after the detector's own default
         for f in frames[:10]:
             det.detect(f)
         times = []

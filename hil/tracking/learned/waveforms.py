@@ -40,6 +40,7 @@ from hil.tracking.coherent import (
     REFLECTION_SHIFTS_M,
     Apex,
     ApexSearch,
+    Band,
     baseband,
     matched_band,
     refine_apex,
@@ -47,7 +48,8 @@ from hil.tracking.coherent import (
 )
 from hil.tracking.learned.model import ModelConfig, RawDetection, evidence_at
 
-__all__ = ["FEATURES", "Waveform", "WaveformHead", "fit_head", "locate_waveforms", "waveform_features"]
+__all__ = ["FEATURES", "Waveform", "WaveformHead", "fit_head", "locate_waveforms", "placement_band",
+           "waveform_features"]
 
 ELEMENT_WIDTH_M = 0.25e-3         # P4-2v: the directivity the implied strength divides out
 SEARCH = ApexSearch()
@@ -99,17 +101,25 @@ def _receive_gain(frame: ChannelFrame, lateral_m: float, axial_m: float) -> floa
     return float(np.sum(directivity * np.maximum(axial_m / rho, 0.0) / rho))
 
 
+def placement_band(frame: ChannelFrame) -> Band:
+    """The matched band the placement beamforms in (the same for `baseband` computed ahead)."""
+    return matched_band(frame.n_samples, frame.fs_hz, DEFAULT_CENTRE_FREQUENCY_HZ, MATCHED_FRACTIONAL_BANDWIDTH)
+
+
 def locate_waveforms(frame: ChannelFrame, peaks: list[RawDetection], out: torch.Tensor,
-                     cfg: ModelConfig) -> list[Waveform]:
+                     cfg: ModelConfig, iq: npt.NDArray[np.complex64] | None = None) -> list[Waveform]:
     """Network peaks (strongest first) -> waveforms placed by the beamformer, merged.
 
     `out` is the network output the peaks came from (`cfg` its config): each waveform also gets
     the network's heat at its final apex, which may not be where the peak that led there was.
+    `iq`: the frame's `baseband(frame, placement_band(frame))` when the caller computed it already
+    (the detector does so on a second thread while the network runs).
     """
     if not peaks:
         return []
-    band = matched_band(frame.n_samples, frame.fs_hz, DEFAULT_CENTRE_FREQUENCY_HZ, MATCHED_FRACTIONAL_BANDWIDTH)
-    iq = baseband(frame, band)
+    band = placement_band(frame)
+    if iq is None:
+        iq = baseband(frame, band)
     found: list[Waveform] = []
     for d in peaks:
         hit = next((w for w in found if w.apex.coherence >= SEARCH.retry_below_coherence and _covered(w, d, frame)),
