@@ -315,7 +315,7 @@ def test_detect_with_the_baseband_on_a_second_thread_equals_the_serial_path() ->
     for frame in frames:
         out, found = det.network(frame)
         assert det.detect(frame) == det._detect_with_head(frame, found, out)     # iq computed in place
-    assert det._side is not None
+    assert LearnedDetector(SHIPPED, use_head=False)._side is None               # no placement, no thread
 
 
 def test_waveform_head_refuses_other_features() -> None:

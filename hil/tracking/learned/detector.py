@@ -94,7 +94,9 @@ class LearnedDetector:
         temporal_as_2d(model)             # inference only: 2-14 % more
         self.model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self._lock = threading.Lock()
-        self._side: ThreadPoolExecutor | None = None     # the baseband's thread, started on first use
+        # the baseband's thread (with a head only; the executor starts it on the first submit)
+        self._side = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="hil-baseband")
+                      if self.head is not None else None)
 
     def raw(self, frame: ChannelFrame) -> torch.Tensor:
         """The network's output (4, rows, lateral) for one frame."""
@@ -112,9 +114,7 @@ class LearnedDetector:
         return self.network(frame)[1]
 
     def detect(self, frame: ChannelFrame) -> list[Detection]:
-        if self.head is not None:
-            if self._side is None:
-                self._side = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hil-baseband")
+        if self._side is not None:
             iq = self._side.submit(baseband, frame, placement_band(frame))   # FFTs release the GIL
             out, found = self.network(frame)
             return self._detect_with_head(frame, found, out, iq.result() if found else None)
