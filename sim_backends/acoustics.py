@@ -61,6 +61,7 @@ __all__ = [
     "Scene",
     "Sphere",
     "bench_render",
+    "random_reflection",
     "random_scene",
     "render_frame",
     "render_frames",
@@ -202,6 +203,21 @@ class ReflectionArtifact:
     def label_m(self) -> tuple[float, float]:
         """(lateral, axial) of the apex in the channel data: the reflector, pushed down by the shift."""
         return self.lateral_m, self.axial_m + self.shift_m
+
+
+REFLECTOR_DISTANCE_M = (1e-3, 15e-3)   # where Table I gives no range: reflectors 1-15 mm from the source
+
+
+def random_reflection(source: Sphere, amplitude: float, rng: np.random.Generator) -> ReflectionArtifact:
+    """A reflection of `source` off a reflector 1-15 mm from it in a random direction (kept 5 mm deep).
+
+    The one draw that the training sets and the simulated rig's world share (distance, then angle).
+    """
+    distance = float(rng.uniform(*REFLECTOR_DISTANCE_M))
+    angle = float(rng.uniform(0.0, 2.0 * math.pi))
+    return ReflectionArtifact.from_reflector(
+        source, source.lateral_m + distance * math.cos(angle),
+        max(source.axial_m + distance * math.sin(angle), 5e-3), amplitude, source.elevation_m)
 
 
 Absorber = Sphere | ReflectionArtifact
@@ -517,10 +533,7 @@ def random_scene(rng: np.random.Generator) -> Scene:
     if rng.integers(0, 2):
         bright = rng.random() < 0.05
         amp = float(rng.uniform(0.77, 1.05) if bright else rng.uniform(0.01, 0.5))
-        distance = float(rng.uniform(1e-3, 15e-3))
-        angle = float(rng.uniform(0, 2 * np.pi))
-        ref_lat, ref_ax = lateral + distance * math.cos(angle), max(axial + distance * math.sin(angle), 5e-3)
-        absorbers.append(ReflectionArtifact.from_reflector(source, ref_lat, ref_ax, amp))
+        absorbers.append(random_reflection(source, amp, rng))
     return Scene(tuple(absorbers), c, float(rng.uniform(-5.0, 2.0)))
 
 

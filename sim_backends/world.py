@@ -9,13 +9,11 @@ the same protocol, rig and seed give the same frames however the threads were sc
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from drivers.interfaces import ChannelFrame
 from hil.config import SimSettings
-from sim_backends.acoustics import Absorber, ProbeGeometry, ReflectionArtifact, Sphere, render_frame
+from sim_backends.acoustics import Absorber, ProbeGeometry, Sphere, random_reflection, render_frame
 from sim_backends.robot import SimRobot
 
 
@@ -68,10 +66,7 @@ def scene_around_tip(settings: SimSettings, tip_in_probe_m: tuple[float, float, 
     for _ in range(int(rng.integers(art.count[0], art.count[1] + 1))):
         bright = rng.random() < art.bright_fraction
         amplitude = float(rng.uniform(*(art.bright_amplitude if bright else art.amplitude)))
-        distance = float(rng.uniform(1e-3, 15e-3))
-        angle = float(rng.uniform(0.0, 2.0 * math.pi))
-        absorbers.append(ReflectionArtifact.from_reflector(
-            tip, x + distance * math.cos(angle), max(z + distance * math.sin(angle), 5e-3), amplitude, y))
+        absorbers.append(random_reflection(tip, amplitude, rng))
     clutter = s.clutter
     for _ in range(int(rng.integers(clutter.count[0], clutter.count[1] + 1))):
         above_m = float(rng.uniform(*clutter.depth_above_tip_mm)) / 1000.0

@@ -44,6 +44,7 @@ from sim_backends.acoustics import (
     ReflectionArtifact,
     Scene,
     Sphere,
+    random_reflection,
     random_scene,
     render_frames,
 )
@@ -76,11 +77,7 @@ def point_source_scene(rng: np.random.Generator) -> Scene:
     source = Sphere(lateral, axial, 0.1e-3, float(rng.uniform(0.7, 1.1)))
     absorbers: list[Absorber] = [source]
     if rng.integers(0, 2):
-        amp = float(rng.uniform(0.7, 1.1))
-        distance = float(rng.uniform(1e-3, 15e-3))
-        angle = float(rng.uniform(0, 2 * np.pi))
-        ref_lat, ref_ax = lateral + distance * math.cos(angle), max(axial + distance * math.sin(angle), 5e-3)
-        absorbers.append(ReflectionArtifact.from_reflector(source, ref_lat, ref_ax, amp))
+        absorbers.append(random_reflection(source, float(rng.uniform(0.7, 1.1)), rng))
     return Scene(tuple(absorbers), c, float(rng.uniform(-5.0, 2.0)))
 
 
