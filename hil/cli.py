@@ -254,6 +254,8 @@ def train(
     threads: Annotated[int, typer.Option(help="torch CPU threads")] = 2,
     checkpoint_every: Annotated[int, typer.Option(help="also write OUT.partial.pt every N steps")] = 0,
     head_frames: Annotated[int, typer.Option(help="held-out frames the waveform head is fitted on (0: none)")] = 8000,
+    head_hard_frames: Annotated[int, typer.Option(help="more head frames with a bright reflection near its source "
+                                                  "(weighted to their share)")] = 6000,   # waveforms.HEAD_HARD_FRAMES
     init: Annotated[Path | None, typer.Option(help="fine-tune: start from this weights file's network")] = None,
     width: Annotated[int, typer.Option(help="channels of the network's temporal part (cost goes as width^2)")] = 128,
 ) -> None:
@@ -261,7 +263,7 @@ def train(
     from hil.tracking.learned.commands import train_command
 
     train_command(data, out, seed, epochs, batch_size, lr, max_frames, threads, checkpoint_every, console,
-                  _bad_input, head_frames, init, width)
+                  _bad_input, head_frames, init, width, head_hard_frames)
 
 
 @app.command()

@@ -15,7 +15,16 @@ from typer.testing import CliRunner
 from drivers.interfaces import ChannelFrame
 from hil.cli import app
 from hil.config import SelectionSpec
-from hil.tracking.coherent import REFLECTION_SHIFTS_M, Apex, baseband, matched_band, refine_apex, reflection_coherence
+from hil.tracking.coherent import (
+    REFLECTION_SHIFTS_M,
+    Apex,
+    baseband,
+    fine_apex,
+    matched_band,
+    refine_apex,
+    reflection_coherence,
+    without_waveform,
+)
 from hil.tracking.detection import Detection
 from hil.tracking.learned.dataset import (
     CLASS_ARTIFACT,
@@ -23,6 +32,7 @@ from hil.tracking.learned.dataset import (
     iter_shards,
     load_manifest,
     render_shard,
+    scene_labels,
     write_dataset,
 )
 from hil.tracking.learned.detector import MODELS_DIR, LearnedDetector, ProximalRule
@@ -37,7 +47,18 @@ from hil.tracking.learned.model import (
     temporal_as_2d,
 )
 from hil.tracking.learned.train import TrainConfig, train
-from hil.tracking.learned.waveforms import FEATURES, Waveform, WaveformHead, _targets, fit_head, locate_waveforms
+from hil.tracking.learned.waveforms import (
+    FEATURES,
+    Waveform,
+    WaveformHead,
+    _lead_m,
+    _targets,
+    companion_search,
+    fit_head,
+    hard_pair,
+    locate_waveforms,
+    placement_band,
+)
 from hil.tracking.registry import DETECTORS
 from hil.tracking.selection import select_tip
 from sim_backends.acoustics import ProbeGeometry, ReflectionArtifact, Sphere, render_frame
@@ -288,6 +309,63 @@ def test_reflection_coherence_reads_the_delay_of_an_artifact() -> None:
         assert best == nearest, (coh, expected)
 
 
+def test_without_waveform_takes_out_one_arrival_curve_and_keeps_the_next() -> None:
+    near, far = Sphere(1e-3, 40e-3, 1.5e-3, 1.0), Sphere(1e-3, 46e-3, 1.5e-3, 1.0)
+    frame = _frame([near, far], snr_db=None)
+    band = placement_band(frame)
+    iq = baseband(frame, band)
+
+    def brightest(data: np.ndarray, sphere: Sphere) -> float:   # a sphere's image is a ring: its maximum
+        return fine_apex(data, frame, band, sphere.lateral_m, sphere.axial_m).magnitude
+
+    rest = without_waveform(iq, frame, band, near.lateral_m, near.axial_m)
+    assert brightest(rest, near) < 0.1 * brightest(iq, near)                 # the near one is gone
+    assert abs(brightest(rest, far) - brightest(iq, far)) < 0.05 * brightest(iq, far)   # 6 mm behind: kept
+    assert np.array_equal(iq, baseband(frame, band))                         # on a copy
+
+
+def _placed(frame: ChannelFrame, lateral_m: float, axial_m: float, evidence: tuple[float, float]) -> Waveform:
+    band = placement_band(frame)
+    iq = baseband(frame, band)
+    apex = fine_apex(iq, frame, band, lateral_m, axial_m)
+    w = Waveform(apex, (lateral_m, axial_m), 0.0, list(evidence), 1)
+    coh = reflection_coherence(iq, frame, band, apex.lateral_m, apex.axial_m)
+    best = int(np.argmax(coh))
+    w.reflection = (float(coh[best] - coh[0]), REFLECTION_SHIFTS_M[best])
+    return w
+
+
+def test_companion_search_finds_the_source_a_bright_reflection_hides() -> None:
+    """A reflector 4 mm beside and 1 mm above the tip: its reflection, as bright, lies 5 mm off, deeper."""
+    tip = Sphere(2e-3, 40e-3, 1.5e-3, 1.0)
+    art = ReflectionArtifact.from_reflector(tip, 6e-3, 39e-3, 0.95)
+    frame = _frame([tip, art], snr_db=2.0)
+    band = placement_band(frame)
+    iq = baseband(frame, band)
+    reflection = _placed(frame, *art.label_m, (0.1, 0.6))
+    assert math.hypot(reflection.apex.lateral_m - art.label_m[0], reflection.apex.axial_m - art.label_m[1]) < 1e-3
+    found = companion_search(iq, frame, band, reflection)
+    assert found is not None and found.coherence > 0.9
+    assert math.hypot(found.lateral_m - tip.lateral_m, found.axial_m - tip.axial_m) < 0.5e-3
+    # the reflection's own frame without the source: nothing focused beside it
+    alone = _frame([art], snr_db=2.0)
+    assert companion_search(baseband(alone, band), alone, band, _placed(alone, *art.label_m, (0.1, 0.6))) is None
+
+
+def test_a_source_leads_its_reflection_on_every_element() -> None:
+    rng = np.random.default_rng(3)
+    xe = (np.arange(64) - 31.5) * 0.3e-3
+    for _ in range(20):
+        tip = Sphere(float(rng.uniform(-15e-3, 15e-3)), 40e-3, 1.5e-3, 1.0)
+        d, a = float(rng.uniform(2e-3, 10e-3)), float(rng.uniform(-math.pi, 0.0))
+        x, z = tip.lateral_m + d * math.cos(a), tip.axial_m + d * math.sin(a)
+        art = ReflectionArtifact.from_reflector(tip, x, z, 1.0)
+        source = Waveform(Apex(tip.lateral_m, tip.axial_m, 1.0, 1.0), (0.0, 0.0), 0.0, [1.0, 0.0], 1)
+        reflection = Waveform(Apex(*art.label_m, 1.0, 1.0), (0.0, 0.0), 0.0, [0.0, 1.0], 1,
+                              reflection=(0.1, art.shift_m))
+        assert _lead_m(source, reflection, xe) >= 0.0 > _lead_m(reflection, source, xe) - 1e-9
+
+
 def test_locate_waveforms_merges_the_networks_ridge_into_one_waveform() -> None:
     det = LearnedDetector(SHIPPED)
     x, z = -45e-3, 50e-3
@@ -326,13 +404,27 @@ def test_waveform_head_refuses_other_features() -> None:
 def test_fit_head_stores_a_head_the_detector_loads(tmp_path: Path) -> None:
     weights = tmp_path / "m.pt"
     weights.write_bytes(SHIPPED.read_bytes())
-    summary = fit_head(weights, n_frames=40, steps=30, n_members=2)
+    summary = fit_head(weights, n_frames=40, steps=30, n_members=2, hard_frames=10)
+    assert summary["hard_frames"] == 10 and summary["hard_in_frames"] <= 40
     sidecar = weights.with_name("m.pt.sha256")
     assert sidecar.read_text().split()[0] == summary["sha256"] == hashlib.sha256(weights.read_bytes()).hexdigest()
     det = LearnedDetector(weights)
     assert det.head is not None and det.head.state["features"] == list(FEATURES) and len(det.head.members) == 2
     dets = det.detect(_fixed_frames()[0][0])
     assert all(0.0 <= d.score <= 1.0 and d.label in ("source", "artifact") for d in dets)
+
+
+def test_hard_pair_is_a_bright_reflection_near_its_source() -> None:
+    source = (CLASS_SOURCE, 0.0, 40e-3, 1.0)
+    assert hard_pair([source, (CLASS_ARTIFACT, 3e-3, 42e-3, 0.9)])
+    assert not hard_pair([source, (CLASS_ARTIFACT, 3e-3, 42e-3, 0.4)])        # faint: the head's usual case
+    assert not hard_pair([source, (CLASS_ARTIFACT, 12e-3, 45e-3, 0.9)])       # far from its source
+    assert not hard_pair([source])
+    frames = render_shard(ProbeGeometry(), "amplitude_aware", 1, 1, 5, keep=lambda s: hard_pair(
+        [(c, x, z, amp) for c, x, z, amp, _ in scene_labels(s)]))
+    assert all(hard_pair([(int(frames.label_class[r]), float(frames.label_lateral_m[r]),
+                           float(frames.label_axial_m[r]), float(frames.label_amplitude[r]))
+                          for r in frames.labels_of(f)]) for f in range(frames.n_frames))
 
 
 def test_evidence_at_reads_the_network_where_the_source_is() -> None:

@@ -42,6 +42,7 @@ __all__ = [
     "patch",
     "refine_apex",
     "reflection_coherence",
+    "without_waveform",
 ]
 
 MATCHED_FRACTIONAL_BANDWIDTH = 0.74   # -6 dB, of the matched band-pass before demodulation (P4-2v)
@@ -355,3 +356,47 @@ def reflection_coherence(iq: npt.NDArray[np.complex64], frame: ChannelFrame, ban
     den = np.maximum(np.abs(a).sum(axis=-1), 1e-12)
     coh: npt.NDArray[np.float32] = (num / den).max(axis=1).astype(np.float32)
     return coh
+
+
+def without_waveform(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, lateral_m: float,
+                     axial_m: float, shift_m: float = 0.0, half_width_m: float = 2.5e-3) -> npt.NDArray[np.complex64]:
+    """A copy of `iq` with one waveform subtracted: the same pulse on every element, each with its own gain.
+
+    Why: a second waveform whose arrival curve runs a millimetre or two ahead of or behind a
+    brighter one is drowned by it in any patch near both; with the brighter one gone, the fainter
+    one focuses where it is. The curve is a source's at the apex (`shift_m` = 0) or a reflection's
+    (`reflection_coherence`'s model: a source `shift_m` shallower, delayed by `shift_m`). Along it,
+    ±`half_width_m` of path, the data aligned across elements are fitted with rank 1 (the pulse
+    times a complex gain per element), and that model is taken out. Zeroing the band
+    instead was tried: it also cuts the part of the other pulse that overlaps, which then read
+    0.8-1.3 mm shallow, and leaves the edges of the brighter one, which focus as a phantom.
+    """
+    n_s, n_ch = frame.n_samples, frame.n_channels
+    xe = _element_lateral_m(frame).astype(np.float64)
+    depth = max(axial_m - shift_m, 1e-4)
+    centre = ((np.hypot(lateral_m - xe, depth) + shift_m) * (frame.fs_hz / frame.sound_speed_m_s)
+              - frame.t0_s * frame.fs_hz)                                       # samples, per element
+    half = math.ceil(half_width_m * frame.fs_hz / frame.sound_speed_m_s)
+    tau = np.arange(-half, half + 1, dtype=np.float64)
+    carrier = 2j * np.pi * band.carrier_bin / n_s
+    # the aligned data: per element, the baseband at centre + tau, carrier restored (as `_delayed`)
+    aligned = _delayed(iq, frame, band, (centre[None, :] + tau[:, None]).astype(np.float32)).astype(np.complex128)
+    # the pulse: the aligned sum over elements, then power iterations towards the first singular
+    # vector (an SVD cost 0.4-0.6 ms; three iterations reach the same model to 1e-4 here)
+    pulse = aligned.sum(axis=1)
+    for _ in range(3):
+        pulse = aligned @ (aligned.conj().T @ pulse)
+        pulse /= max(float(np.linalg.norm(pulse)), 1e-30)
+    model = np.outer(pulse, pulse.conj() @ aligned)                            # (tau, element): gain per element
+    model *= np.outer(np.exp(-carrier * tau), np.exp(-carrier * centre))      # carrier off: baseband again
+    # back onto the integer rows each element's window covers (baseband varies slowly: linear is enough)
+    rows = np.ceil(centre - half)[None, :] + np.arange(2 * half, dtype=np.float64)[:, None]   # (k, element)
+    t = rows - centre[None, :] + half                                          # 0 .. 2 half, on tau's grid
+    j = np.minimum(t.astype(np.int64), 2 * half - 1)
+    frac = t - j
+    cols = np.arange(n_ch)[None, :]
+    value = model[j, cols] * (1.0 - frac) + model[j + 1, cols] * frac
+    inside = (rows >= 0) & (rows < n_s)
+    out = iq.copy()
+    out[rows[inside].astype(np.int64), np.broadcast_to(cols, rows.shape)[inside]] -= value[inside].astype(np.complex64)
+    return out

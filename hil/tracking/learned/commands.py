@@ -42,7 +42,8 @@ def dataset_command(out: Path, frames: int, seed: int, variant: str, shard_frame
 
 def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: int, lr: float,
                   max_frames: int | None, threads: int, checkpoint_every: int, console: Console,
-                  bad_input: BadInput, head_frames: int = 0, init: Path | None = None, width: int = 128) -> None:
+                  bad_input: BadInput, head_frames: int = 0, init: Path | None = None, width: int = 128,
+                  head_hard_frames: int = 0) -> None:
     from hil.tracking.learned.dataset import load_manifest
     from hil.tracking.learned.train import TrainConfig, train
     from hil.tracking.learned.waveforms import fit_head
@@ -79,10 +80,11 @@ def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: i
         if head_frames > 0:
             try:
                 with console.status(f"fitting the waveform head on {head_frames} held-out frames"):
-                    head = fit_head(result.out, head_frames)
+                    head = fit_head(result.out, head_frames, hard_frames=head_hard_frames)
             except ValueError as exc:
                 raise bad_input(f"the network is written, without a waveform head: {exc}") from None
-            console.print(f"waveform head on {head_frames} held-out frames: {head['waveforms']} waveforms "
+            console.print(f"waveform head on {head_frames} held-out frames (+ {head_hard_frames} of the hard "
+                          f"stratum): {head['waveforms']} waveforms "
                           f"(source / artifact / nothing {head['class_counts']}), log loss {head['log_loss']}; "
                           f"sha256 now {head['sha256']}")
 

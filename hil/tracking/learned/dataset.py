@@ -128,10 +128,16 @@ class Shard:
         return np.flatnonzero(self.label_frame == frame)
 
 
-def render_shard(geometry: ProbeGeometry, variant: str, seed: int, index: int, n_frames: int) -> Shard:
+def render_shard(geometry: ProbeGeometry, variant: str, seed: int, index: int, n_frames: int,
+                 keep: Callable[[Scene], bool] | None = None) -> Shard:
+    """`n_frames` frames of the variant's scenes; with `keep`, only scenes it accepts (drawn until enough are)."""
     rng = np.random.default_rng([seed, index])
     make = SCENE_MAKERS[variant]
-    scenes = [make(rng) for _ in range(n_frames)]
+    scenes: list[Scene] = []
+    while len(scenes) < n_frames:
+        scene = make(rng)
+        if keep is None or keep(scene):
+            scenes.append(scene)
     data = render_frames(geometry, scenes, rng)
     rows = [(f, *lab) for f, s in enumerate(scenes) for lab in scene_labels(s)]
     table = np.array(rows, dtype=np.float64).reshape(-1, 6)

@@ -257,14 +257,16 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--init", type=Path, default=None, help="fine-tune from this weights file")
     p.add_argument("--width", type=int, default=128, help="channels of the network's temporal part")
+    from hil.tracking.learned.waveforms import HEAD_HARD_FRAMES, fit_head
+
     p.add_argument("--head-frames", type=int, default=8000, help="held-out frames for the waveform head (0: none)")
+    p.add_argument("--head-hard-frames", type=int, default=HEAD_HARD_FRAMES,
+                   help="more head frames from the hard stratum: a bright reflection near its source")
     p.add_argument("--head-only", action="store_true", help="only (re)fit the waveform head of --out")
     a = p.parse_args(argv)
-    from hil.tracking.learned.waveforms import fit_head
-
     if a.head_only:
         torch.set_num_threads(max(1, a.threads))
-        print(fit_head(a.out, a.head_frames))
+        print(fit_head(a.out, a.head_frames, hard_frames=a.head_hard_frames))
         return
     if a.data is None:
         p.error("--data is required (unless --head-only)")
@@ -274,7 +276,7 @@ def main(argv: list[str] | None = None) -> None:
     if res is not None:
         print(f"wrote {res.out} sha256 {res.sha256} in {res.wall_s:.1f} s")
         if a.head_frames > 0:
-            print(fit_head(res.out, a.head_frames))
+            print(fit_head(res.out, a.head_frames, hard_frames=a.head_hard_frames))
 
 
 if __name__ == "__main__":

@@ -7,12 +7,19 @@ spreads its heat along the waveform's arrival circle as a row of weak peaks. So:
 1. placement: every network peak, strongest first, is handed to the coherent beamformer
    (`coherent.refine_apex`), which finds the apex near it knowing the sound speed; peaks on the
    arc an earlier peak's search already covered are merged into that waveform, not re-searched;
+   where two waveforms overlap (a bright reflection a few mm from its source), the brighter one
+   is subtracted from the data (`coherent.without_waveform`) and the other looked for beside it:
+   at an inside peak's own place when its patch walked more than `WALK_M` (`_own_place`), and
+   above the strongest waveform when the network calls it an artifact with no source near it
+   (`companion_search`);
 2. classification: a small head (`WaveformHead`, five MLPs with one hidden layer of 16) turns, per waveform,
    the network's source and artifact evidence and what the beamformer measured (coherence, the
    absorber strength the waveform implies once the probe's directivity and spreading are divided
    out, relative to the frame's strongest, depth behind it, inside or outside the aperture, and
    how many other focused waveforms the frame holds and how strong the strongest is, and how
-   much better it focuses as a delayed reflection than as a source: `coherent.reflection_coherence`) into
+   much better it focuses as a delayed reflection than as a source: `coherent.reflection_coherence`;
+   whether it was found beside another, and whether its arrival curve runs ahead of or behind a
+   neighbour's on every element, as a source's runs ahead of its reflection's: `_lead_m`) into
    P(source), P(artifact), P(nothing). Trained with log loss on held-out rendered frames, those
    are probabilities: a detection's `score` is the probability of its label, which is what the
    validity rule's 0.7 means.
@@ -42,22 +49,27 @@ from hil.tracking.coherent import (
     ApexSearch,
     Band,
     baseband,
+    beamform_points,
+    fine_apex,
     matched_band,
     refine_apex,
     reflection_coherence,
+    without_waveform,
 )
-from hil.tracking.learned.model import ModelConfig, RawDetection, evidence_at
+from hil.tracking.learned.model import ModelConfig, RawDetection, evidence_at, first_arrival_s
 
-__all__ = ["FEATURES", "Waveform", "WaveformHead", "fit_head", "locate_waveforms", "placement_band",
-           "waveform_features"]
+__all__ = ["FEATURES", "HEAD_HARD_FRAMES", "Waveform", "WaveformHead", "companion_search", "fit_head", "hard_pair",
+           "locate_waveforms", "placement_band", "waveform_features"]
 
 ELEMENT_WIDTH_M = 0.25e-3         # P4-2v: the directivity the implied strength divides out
 SEARCH = ApexSearch()
 FEATURES = ("source_evidence", "artifact_evidence", "coherence", "relative_strength", "log_relative_strength",
             "depth_behind_strongest", "outside_aperture", "axial", "peaks_merged", "other_waveforms",
             "strongest_other", "reflection_gain", "reflection_shift", "apex_source_evidence",
-            "apex_artifact_evidence")
+            "apex_artifact_evidence", "companion", "ahead_of_other", "behind_other")
 FOCUSED = SEARCH.focused  # coherence above which a waveform counts as one
+LEAD_REACH_M = 15e-3      # other waveforms this near are asked whether one leads the other on every element
+LEAD_SLACK_M = 0.5e-3     # ... up to this much behind on some element (the fitted curves are not exact)
 CLASSES = ("source", "artifact", "nothing")
 
 
@@ -73,6 +85,7 @@ class Waveform:
     strength: float = 0.0                 # implied absorber strength (arbitrary units)
     reflection: tuple[float, float] = (0.0, 0.0)   # (coherence gain, delay in m) of the best reflection fit
     apex_evidence: tuple[float, float] = (0.0, 0.0)  # the network's (source, artifact) heat at the apex
+    companion: bool = False               # found by `companion_search`, not from a network peak
 
 
 def _covered(w: Waveform, d: RawDetection, frame: ChannelFrame) -> bool:
@@ -121,13 +134,20 @@ def locate_waveforms(frame: ChannelFrame, peaks: list[RawDetection], out: torch.
     if iq is None:
         iq = baseband(frame, band)
     found: list[Waveform] = []
+    half_aperture = frame.n_channels * frame.element_pitch_m / 2
     for d in peaks:
         hit = next((w for w in found if w.apex.coherence >= SEARCH.retry_below_coherence and _covered(w, d, frame)),
                    None)
         if hit is None:
             apex = refine_apex(iq, frame, band, d.lateral_m, d.axial_m, d.first_arrival_s, SEARCH)
-            hit = next((w for w in found if math.hypot(apex.lateral_m - w.apex.lateral_m,
-                                                       apex.axial_m - w.apex.axial_m) < 2e-3), None)
+            own = _own_place(iq, frame, band, d, apex, half_aperture)
+            if own is not None:
+                # the peak's evidence stays at its own place; the apex its patch walked to is kept beside it
+                if _nearest(found, apex) is None:
+                    t = float(first_arrival_s(apex.lateral_m, apex.axial_m, frame.sound_speed_m_s, cfg))
+                    found.append(Waveform(apex, (apex.lateral_m, apex.axial_m), t, [0.0, 0.0], 0, companion=True))
+                apex = own
+            hit = _nearest(found, apex)
             if hit is None:
                 found.append(Waveform(apex, (d.lateral_m, d.axial_m), d.first_arrival_s, list(d.evidence), 1))
                 continue
@@ -136,13 +156,138 @@ def locate_waveforms(frame: ChannelFrame, peaks: list[RawDetection], out: torch.
         hit.evidence = [max(a, b) for a, b in zip(hit.evidence, d.evidence, strict=True)]
         hit.peaks += 1
     for w in found:
-        gain = _receive_gain(frame, w.apex.lateral_m, w.apex.axial_m)
-        w.strength = w.apex.magnitude / gain if gain > 0 else 0.0
-        coh = reflection_coherence(iq, frame, band, w.apex.lateral_m, w.apex.axial_m)
-        best = int(np.argmax(coh))
-        w.reflection = (float(coh[best] - coh[0]), REFLECTION_SHIFTS_M[best])
-        w.apex_evidence = evidence_at(out, w.apex.lateral_m, w.apex.axial_m, frame.sound_speed_m_s, cfg)
+        _measure(w, iq, frame, band, out, cfg)
+        if w.peaks == 0:
+            w.evidence = [max(a, b) for a, b in zip(w.evidence, w.apex_evidence, strict=True)]
+    lone = _lone_artifact(found)
+    if lone is not None:
+        beside = companion_search(iq, frame, band, lone)
+        if beside is not None and _nearest(found, beside) is None:
+            t = float(first_arrival_s(beside.lateral_m, beside.axial_m, frame.sound_speed_m_s, cfg))
+            w = Waveform(beside, (beside.lateral_m, beside.axial_m), t, [0.0, 0.0], 0, companion=True)
+            _measure(w, iq, frame, band, out, cfg)
+            w.evidence = list(w.apex_evidence)
+            found.append(w)
     return found
+
+
+WALK_M = 2.5e-3            # a peak's patch that ends farther than this from the peak has walked
+OWN_FOCUSED = 0.7          # ... and what focuses at the peak's place once the walked-to waveform is out
+OWN_EDGE_M = 3e-3          # peaks up to this far beyond the array's edge get the second look too
+
+
+def _nearest(found: list[Waveform], apex: Apex, within_m: float = 2e-3) -> Waveform | None:
+    """The waveform already found within `within_m` of `apex`: the same waveform."""
+    return next((w for w in found if math.hypot(apex.lateral_m - w.apex.lateral_m,
+                                                apex.axial_m - w.apex.axial_m) < within_m), None)
+
+
+def _own_place(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, d: RawDetection, apex: Apex,
+               half_aperture_m: float) -> Apex | None:
+    """A second waveform at a peak's own place, when its patch walked to a brighter neighbour.
+
+    Why: two waveforms a few millimetres apart under the array (a bright reflection beside its
+    source) share their patches, and `refine_apex` follows whichever focuses better; the network
+    saw the other one too, and its evidence would land on the wrong waveform. With the walked-to
+    waveform subtracted (`coherent.without_waveform`), a patch at the peak's place finds the other
+    one when it is there (focused to `OWN_FOCUSED`, and at least `COMPANION_RELATIVE` as bright).
+    Farther than `OWN_EDGE_M` beyond the array's edge the network's lateral reading is rough and a
+    walk is what `refine_apex` is for: no second look there.
+    """
+    walked = math.hypot(apex.lateral_m - d.lateral_m, apex.axial_m - d.axial_m)
+    if abs(d.lateral_m) > half_aperture_m + OWN_EDGE_M or walked <= WALK_M:
+        return None
+    q = without_waveform(iq, frame, band, apex.lateral_m, apex.axial_m)
+    own = fine_apex(q, frame, band, d.lateral_m, d.axial_m, SEARCH)
+    if (own.coherence < OWN_FOCUSED or own.magnitude < COMPANION_RELATIVE * apex.magnitude
+            or math.hypot(own.lateral_m - apex.lateral_m, own.axial_m - apex.axial_m) <= WALK_M):
+        return None
+    return own
+
+
+def _measure(w: Waveform, iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, out: torch.Tensor,
+             cfg: ModelConfig) -> None:
+    """What the head reads besides the network's peaks: implied strength, reflection fit, heat at the apex."""
+    gain = _receive_gain(frame, w.apex.lateral_m, w.apex.axial_m)
+    w.strength = w.apex.magnitude / gain if gain > 0 else 0.0
+    coh = reflection_coherence(iq, frame, band, w.apex.lateral_m, w.apex.axial_m)
+    best = int(np.argmax(coh))
+    w.reflection = (float(coh[best] - coh[0]), REFLECTION_SHIFTS_M[best])
+    w.apex_evidence = evidence_at(out, w.apex.lateral_m, w.apex.axial_m, frame.sound_speed_m_s, cfg)
+
+
+def _lone_artifact(waveforms: list[Waveform], reach_m: float = 15e-3) -> Waveform | None:
+    """The strongest focused waveform, when the network calls it an artifact and no focused waveform
+    it calls a source lies within `reach_m`: a reflection whose source the network did not find."""
+    focused = [w for w in waveforms if w.apex.coherence >= FOCUSED]
+    if not focused:
+        return None
+    top = max(focused, key=lambda w: w.strength)
+    if top.evidence[0] >= top.evidence[1]:
+        return None
+    if any(w.evidence[0] >= w.evidence[1] and math.hypot(w.apex.lateral_m - top.apex.lateral_m,
+                                                         w.apex.axial_m - top.apex.axial_m) <= reach_m
+           for w in focused):
+        return None
+    return top
+
+
+COMPANION_LATERAL_M = 7e-3          # the search box about the waveform: ±7 mm lateral,
+COMPANION_AXIAL_M = (-8e-3, 0.5e-3)  # 8 mm shallower to 0.5 mm deeper (a source is never deeper than its reflection)
+COMPANION_STEP_M = 0.5e-3
+COMPANION_RELATIVE = 0.3            # a companion's image peak against the waveform's (the residue is fainter)
+
+
+def companion_search(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, w: Waveform) -> Apex | None:
+    """The best focused apex near waveform `w` once `w` itself is taken out of the data, or None.
+
+    Why: where a bright reflection's arrival curve runs a millimetre or two behind its source's,
+    the network sees one waveform (the reflection) and every patch near both re-centres on the
+    brighter ridge. A reflection's apex lies d (1 + sin a) deeper than its source for a reflector
+    at distance d and angle a from it: never shallower, so the box reaches up, not down. With `w`
+    subtracted (`coherent.without_waveform`, along its best reflection model), a coherent grid
+    over the box finds the source, and a fine patch places it. What the subtraction leaves of `w`
+    itself focuses too, but faintly: a companion must be `COMPANION_RELATIVE` as bright as `w`
+    (on the reflections alone of 200 bright sweep scenes, 2 residues passed that; 59 of 85 sources
+    within 8 mm of their reflection were found).
+    """
+    q = without_waveform(iq, frame, band, w.apex.lateral_m, w.apex.axial_m, w.reflection[1])
+    xs = w.apex.lateral_m + np.arange(-COMPANION_LATERAL_M, COMPANION_LATERAL_M + 1e-9, COMPANION_STEP_M)
+    zs = w.apex.axial_m + np.arange(COMPANION_AXIAL_M[0], COMPANION_AXIAL_M[1] + 1e-9, COMPANION_STEP_M)
+    zs = zs[zs > 2e-3]
+    if zs.size == 0:
+        return None
+    lat, ax = np.meshgrid(xs, zs)
+    image = beamform_points(q, frame, band, lat, ax, element_step=2)
+    k = int(np.argmax(image))
+    apex = fine_apex(q, frame, band, float(lat.flat[k]), float(ax.flat[k]), SEARCH)
+    return apex if apex.coherence >= FOCUSED and apex.magnitude >= COMPANION_RELATIVE * w.apex.magnitude else None
+
+
+def _lead_m(a: Waveform, b: Waveform, element_lateral_m: npt.NDArray[np.float64]) -> float:
+    """How far (path, m) `a`'s arrival curve runs ahead of `b`'s on the element where it leads least.
+
+    Each curve is the waveform's best fit (`Waveform.reflection`: a source, or a reflection with
+    its delay). A reflection's path (source -> reflector -> element) is never shorter than its
+    source's own (the triangle inequality): a source leads its reflection on every element, and
+    the lead is >= 0; two unrelated waveforms cross, and neither leads.
+    """
+    return float(np.min(_arrival_path_m(b, element_lateral_m) - _arrival_path_m(a, element_lateral_m)))
+
+
+def _leads(a: Waveform, b: Waveform, element_lateral_m: npt.NDArray[np.float64]) -> float:
+    """1 when `a` leads `b` on every element (as a source leads its reflection), 0 when it falls
+    `LEAD_SLACK_M` behind somewhere, linear between. The margin itself says little: where an
+    element lies on the line from the reflector through the source the lead is 0 however far
+    apart they are, so the sign is the feature."""
+    return min(max(_lead_m(a, b, element_lateral_m) / LEAD_SLACK_M + 1.0, 0.0), 1.0)
+
+
+def _arrival_path_m(w: Waveform, element_lateral_m: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    shift = w.reflection[1]
+    path: npt.NDArray[np.float64] = np.hypot(w.apex.lateral_m - element_lateral_m,
+                                             max(w.apex.axial_m - shift, 1e-4)) + shift
+    return path
 
 
 def waveform_features(frame: ChannelFrame, waveforms: list[Waveform]) -> npt.NDArray[np.float32]:
@@ -152,16 +297,21 @@ def waveform_features(frame: ChannelFrame, waveforms: list[Waveform]) -> npt.NDA
     strongest = max(waveforms, key=lambda w: w.strength)
     top = max(strongest.strength, 1e-12)
     half_aperture = frame.n_channels * frame.element_pitch_m / 2
+    xe = ((np.arange(frame.n_channels) - (frame.n_channels - 1) / 2) * frame.element_pitch_m).astype(np.float64)
     rows = []
     for w in waveforms:
         rel = w.strength / top
         others = [o.strength / top for o in waveforms if o is not w and o.apex.coherence >= FOCUSED]
+        near = [o for o in waveforms if o is not w and o.apex.coherence >= FOCUSED
+                and math.hypot(o.apex.lateral_m - w.apex.lateral_m, o.apex.axial_m - w.apex.axial_m) <= LEAD_REACH_M]
+        ahead = max((_leads(w, o, xe) for o in near), default=0.0)
+        behind = max((_leads(o, w, xe) for o in near), default=0.0)
         rows.append([
             w.evidence[0], w.evidence[1], w.apex.coherence, rel, math.log(max(rel, 1e-3)),
             float(np.clip((w.apex.axial_m - strongest.apex.axial_m) / 10e-3, -2.0, 2.0)),
             float(abs(w.apex.lateral_m) > half_aperture), w.apex.axial_m / 0.1, min(w.peaks, 6) / 6,
             min(len(others), 3) / 3, max(others, default=0.0), w.reflection[0], w.reflection[1] / 15e-3,
-            *w.apex_evidence,
+            *w.apex_evidence, float(w.companion), ahead, behind,
         ])
     return np.asarray(rows, dtype=np.float32)
 
@@ -227,42 +377,81 @@ def _targets(frame_labels: list[tuple[int, float, float]], waveforms: list[Wavef
     return out
 
 
+HARD_AMPLITUDE = 0.77      # the hard stratum of the head's data: a reflection this bright (Table I's bright 5 %) ...
+HARD_WITHIN_M = 8e-3       # ... whose apex lies this near its source
+HEAD_HARD_FRAMES = 6000    # `hil train`'s and `--head-only`'s default number of them
+
+
+def hard_pair(labels: list[tuple[int, float, float, float]]) -> bool:
+    """Whether a frame's (class, lateral, axial, amplitude) labels hold a bright reflection near its source."""
+    sources = [(x, z) for cls, x, z, _ in labels if cls == 0]
+    return any(cls == 1 and amp >= HARD_AMPLITUDE and any(math.hypot(x - sx, z - sz) <= HARD_WITHIN_M
+                                                         for sx, sz in sources)
+               for cls, x, z, amp in labels)
+
+
 def fit_head(weights: Path, n_frames: int = 8000, seed: int = 777, match_mm: float = 2.0, hidden: int = 16,
-             steps: int = 1500, n_members: int = 5) -> dict[str, Any]:
+             steps: int = 1500, n_members: int = 5, hard_frames: int = 0) -> dict[str, Any]:
     """Fit the waveform head on `n_frames` held-out frames of the file's variant; store it in the file.
 
     Frames are rendered with seed `seed` (not a training seed); the network runs with the
     detector's own settings; a waveform's target is the class of the label within `match_mm`
     of its apex, or "nothing". The head (and the `.sha256`) are rewritten in place.
+
+    `hard_frames`: that many more frames from the hard stratum (`hard_pair`: a bright reflection
+    within `HARD_WITHIN_M` of its source), drawn from the same scenes by rejection. About 1 % of
+    Table I frames are such, so `n_frames` alone holds a few dozen, and there the head's answer
+    depends on the fit. The stratum's frames are weighted so that together they count as much as
+    the stratum's share of the `n_frames` (stratified sampling): the head is fitted to the same
+    distribution, with ten times the data where it is hardest.
     """
-    from hil.tracking.learned.dataset import render_shard
+    from hil.tracking.learned.dataset import render_shard, scene_labels
     from hil.tracking.learned.detector import LearnedDetector
     from hil.tracking.learned.train import sha256_of
-    from sim_backends.acoustics import ProbeGeometry
+    from sim_backends.acoustics import ProbeGeometry, Scene
+
+    def in_stratum(scene: Scene) -> bool:
+        return hard_pair([(cls, x, z, amp) for cls, x, z, amp, _ in scene_labels(scene)])
 
     sidecar = weights.with_name(weights.name + ".sha256")
     det = LearnedDetector(weights, use_head=False)          # checks the file against its .sha256
-    shard = render_shard(ProbeGeometry(), det.config.variant, seed, 0, n_frames)
+    shards = [render_shard(ProbeGeometry(), det.config.variant, seed, 0, n_frames)]
+    if hard_frames > 0:
+        shards.append(render_shard(ProbeGeometry(), det.config.variant, seed, 1, hard_frames, keep=in_stratum))
     xs: list[npt.NDArray[np.float32]] = []
     ys: list[int] = []
-    for f in range(shard.n_frames):
-        frame = ChannelFrame(shard.channel_data[f], shard.fs_hz, float(shard.sound_speed_m_s[f]),
-                             shard.element_pitch_m, float(shard.t0_s[f]), f, f, 0)
-        out, peaks = det.network(frame)
-        waves = locate_waveforms(frame, peaks, out, det.config)
-        labels = [(int(shard.label_class[r]), float(shard.label_lateral_m[r]), float(shard.label_axial_m[r]))
-                  for r in shard.labels_of(f)]
-        xs.append(waveform_features(frame, waves))
-        ys.extend(_targets(labels, waves, match_mm * 1e-3))
+    frame_of_row: list[tuple[int, bool]] = []               # (shard, in the stratum) per waveform
+    natural_in_stratum = 0
+    for k, shard in enumerate(shards):
+        for f in range(shard.n_frames):
+            frame = ChannelFrame(shard.channel_data[f], shard.fs_hz, float(shard.sound_speed_m_s[f]),
+                                 shard.element_pitch_m, float(shard.t0_s[f]), f, f, 0)
+            out, peaks = det.network(frame)
+            waves = locate_waveforms(frame, peaks, out, det.config)
+            rows = shard.labels_of(f)
+            labels = [(int(shard.label_class[r]), float(shard.label_lateral_m[r]), float(shard.label_axial_m[r]))
+                      for r in rows]
+            hard = hard_pair([(c, x, z, float(shard.label_amplitude[r])) for (c, x, z), r in zip(labels, rows,
+                                                                                                 strict=True)])
+            natural_in_stratum += int(hard and k == 0)
+            xs.append(waveform_features(frame, waves))
+            ys.extend(_targets(labels, waves, match_mm * 1e-3))
+            frame_of_row.extend([(k, hard)] * len(waves))
+    stratum_weight = natural_in_stratum / (natural_in_stratum + hard_frames) if hard_frames > 0 else 1.0
+    w = np.asarray([stratum_weight if hard else 1.0 for _, hard in frame_of_row], dtype=np.float32)
     x = np.concatenate(xs)
     y = np.asarray(ys, dtype=np.int64)
     if y.size < 20 or np.bincount(y, minlength=3)[0] < 10:
         raise ValueError(f"{weights}: the network found {y.size} waveforms ({int((y == 0).sum())} sources) in "
                          f"{n_frames} held-out frames, too few to fit the waveform head: train it longer")
     mean, std = x.mean(axis=0), np.maximum(x.std(axis=0), 1e-6)
-    xt, yt = torch.from_numpy((x - mean) / std), torch.from_numpy(y)
+    xt, yt, wt = torch.from_numpy((x - mean) / std), torch.from_numpy(y), torch.from_numpy(w)
     rng = np.random.default_rng(seed)
     members, losses = [], []
+
+    def weighted_loss(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        return (nn.functional.cross_entropy(logits, target, reduction="none") * weight).sum() / weight.sum()
+
     for k in range(n_members):
         torch.manual_seed(seed + k)
         sample = torch.from_numpy(rng.integers(0, y.size, y.size))      # bootstrap
@@ -270,15 +459,16 @@ def fit_head(weights: Path, n_frames: int = 8000, seed: int = 777, match_mm: flo
         opt = torch.optim.Adam(mlp.parameters(), lr=1e-2, weight_decay=1e-4)
         for _ in range(steps):
             opt.zero_grad()
-            loss = nn.functional.cross_entropy(mlp(xt[sample]), yt[sample])
+            loss = weighted_loss(mlp(xt[sample]), yt[sample], wt[sample])
             loss.backward()  # type: ignore[no-untyped-call]
             opt.step()
         with torch.no_grad():
-            losses.append(float(nn.functional.cross_entropy(mlp(xt), yt)))
+            losses.append(float(weighted_loss(mlp(xt), yt, wt)))
         members.append({name: v.detach().tolist() for name, v in mlp.state_dict().items()})
     state = {"features": list(FEATURES), "classes": list(CLASSES), "hidden": hidden,
              "mean": mean.tolist(), "std": std.tolist(), "members": members,
-             "frames": n_frames, "seed": seed, "match_mm": match_mm, "waveforms": int(y.size),
+             "frames": n_frames, "hard_frames": hard_frames, "hard_in_frames": natural_in_stratum,
+             "seed": seed, "match_mm": match_mm, "waveforms": int(y.size),
              "class_counts": np.bincount(y, minlength=3).tolist(), "log_loss": round(float(np.mean(losses)), 4)}
     payload = torch.load(weights, map_location="cpu", weights_only=True)
     payload.pop("score_calibration", None)   # the isotonic map of earlier files: the head replaces it
@@ -286,4 +476,5 @@ def fit_head(weights: Path, n_frames: int = 8000, seed: int = 777, match_mm: flo
     torch.save(payload, weights)
     digest = sha256_of(weights)
     sidecar.write_text(f"{digest}  {weights.name}\n")
-    return {k: state[k] for k in ("frames", "seed", "waveforms", "class_counts", "log_loss")} | {"sha256": digest}
+    keys = ("frames", "hard_frames", "hard_in_frames", "seed", "waveforms", "class_counts", "log_loss")
+    return {k: state[k] for k in keys} | {"sha256": digest}
