@@ -3,7 +3,10 @@
 A sweep run holds about 600 frames and loses the tip in 0-3 of them, so its rejection rate swings
 by a percent from seed to seed; this renders many independent frames of the same world (the rig's
 `sim` section: tip, reflection artifacts, clutter, SNR, via `sim_backends.world.scene_around_tip`)
-at tip positions spread evenly along the protocol's sweep, runs the detector and the protocol's
+at tip positions spread evenly along the protocol's sweep (planned in the rig's nominal probe
+frame, seen in the true one, as in a run: on the default rig the ends are at -20.0 and +18.0 mm,
+elevation -0.4 to +0.1 mm; before 2026-12-15 stop 11 the nominal frame was used, which missed
+the far end's hardest frames), runs the detector and the protocol's
 selection on each, and counts the frames where the validity rule would lose the tip: no source,
 the selected tip more than `--miss-mm` from the truth, or its score under the rule's `min_score`.
 Each such frame costs a run up to `window_frames` valid frames.
@@ -53,12 +56,16 @@ def main() -> None:
     centre = np.asarray(protocol.sweep.centre_mm, dtype=np.float64) / 1000.0
     half_m = protocol.sweep.length_mm / 2000.0
     positions = np.random.default_rng([a.seed, 0]).uniform(-half_m, half_m, a.frames)
+    # the sweep is planned in the nominal probe frame; the world sees the tip in the true one
+    true_probe_in_base = rig.sim.probe_pose_in_base.transform()
+    nominal_to_true = true_probe_in_base.inverse().compose(rig.nominal_probe_pose_in_base.transform())
     lost: list[tuple[int, str, float, float, float | None]] = []
     bright_frames = 0
     for start in range(0, a.frames, a.chunk):
         scenes, truths, brights = [], [], []
         for i in range(start, min(start + a.chunk, a.frames)):
-            truth = (float(centre[0] + positions[i]), float(centre[1]), float(centre[2]))
+            x, y, z = nominal_to_true.apply(centre + np.array([positions[i], 0.0, 0.0]))
+            truth = (float(x), float(y), float(z))
             absorbers, snr_db = scene_around_tip(rig.sim, truth, np.random.default_rng([a.seed, i, 1]))
             scenes.append(Scene(tuple(absorbers), c, snr_db))
             truths.append(truth)

@@ -9,7 +9,7 @@ spreads its heat along the waveform's arrival circle as a row of weak peaks. So:
    arc an earlier peak's search already covered are merged into that waveform, not re-searched;
    where two waveforms overlap (a bright reflection a few mm from its source), the brighter one
    is subtracted from the data (`coherent.without_waveform`) and the other looked for beside it:
-   at an inside peak's own place when its patch walked more than `WALK_M` (`_own_place`), and
+   at a peak's own place when its patch walked more than `WALK_M` (`_own_place`), and
    above the strongest waveform when the network calls it an artifact with no source near it
    (`companion_search`);
 2. classification: a small head (`WaveformHead`, five MLPs with one hidden layer of 16) turns, per waveform,
@@ -70,6 +70,8 @@ FEATURES = ("source_evidence", "artifact_evidence", "coherence", "relative_stren
 FOCUSED = SEARCH.focused  # coherence above which a waveform counts as one
 LEAD_REACH_M = 15e-3      # other waveforms this near are asked whether one leads the other on every element
 LEAD_SLACK_M = 0.5e-3     # ... up to this much behind on some element (the fitted curves are not exact)
+LEAD_STRENGTH_RATIO = 0.4  # ... when the two are within this factor of each other's strength: a faint absorber
+#                            above the tip (the study's proximal clutter) leads it too, but is no source of it
 CLASSES = ("source", "artifact", "nothing")
 
 
@@ -85,7 +87,7 @@ class Waveform:
     strength: float = 0.0                 # implied absorber strength (arbitrary units)
     reflection: tuple[float, float] = (0.0, 0.0)   # (coherence gain, delay in m) of the best reflection fit
     apex_evidence: tuple[float, float] = (0.0, 0.0)  # the network's (source, artifact) heat at the apex
-    companion: bool = False               # found by `companion_search`, not from a network peak
+    companion: bool = False               # placed beside another (`_own_place`, `companion_search`), not from a peak
 
 
 def _covered(w: Waveform, d: RawDetection, frame: ChannelFrame) -> bool:
@@ -236,6 +238,8 @@ COMPANION_LATERAL_M = 7e-3          # the search box about the waveform: ±7 mm 
 COMPANION_AXIAL_M = (-8e-3, 0.5e-3)  # 8 mm shallower to 0.5 mm deeper (a source is never deeper than its reflection)
 COMPANION_STEP_M = 0.5e-3
 COMPANION_RELATIVE = 0.3            # a companion's image peak against the waveform's (the residue is fainter)
+COMPANION_STRENGTH = 0.5            # ... and its implied strength: a source is not much fainter than its reflection
+#                                     (Table I: 0.7-1.1 against at most 1.05); faint clutter above is not one
 
 
 def companion_search(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, w: Waveform) -> Apex | None:
@@ -248,8 +252,9 @@ def companion_search(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: B
     subtracted (`coherent.without_waveform`, along its best reflection model), a coherent grid
     over the box finds the source, and a fine patch places it. What the subtraction leaves of `w`
     itself focuses too, but faintly: a companion must be `COMPANION_RELATIVE` as bright as `w`
-    (on the reflections alone of 200 bright sweep scenes, 2 residues passed that; 59 of 85 sources
-    within 8 mm of their reflection were found).
+    in the image and `COMPANION_STRENGTH` as strong once spreading and directivity are divided out
+    (the image gate measured on 200 sweep scenes with a bright reflection: rendered without their source, 2
+    residues passed that; rendered whole, 59 of the 85 sources within 8 mm of it were found).
     """
     q = without_waveform(iq, frame, band, w.apex.lateral_m, w.apex.axial_m, w.reflection[1])
     xs = w.apex.lateral_m + np.arange(-COMPANION_LATERAL_M, COMPANION_LATERAL_M + 1e-9, COMPANION_STEP_M)
@@ -261,7 +266,11 @@ def companion_search(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: B
     image = beamform_points(q, frame, band, lat, ax, element_step=2)
     k = int(np.argmax(image))
     apex = fine_apex(q, frame, band, float(lat.flat[k]), float(ax.flat[k]), SEARCH)
-    return apex if apex.coherence >= FOCUSED and apex.magnitude >= COMPANION_RELATIVE * w.apex.magnitude else None
+    if apex.coherence < FOCUSED or apex.magnitude < COMPANION_RELATIVE * w.apex.magnitude:
+        return None
+    gain = _receive_gain(frame, apex.lateral_m, apex.axial_m)
+    strength = apex.magnitude / gain if gain > 0 else 0.0
+    return apex if strength >= COMPANION_STRENGTH * w.strength else None
 
 
 def _lead_m(a: Waveform, b: Waveform, element_lateral_m: npt.NDArray[np.float64]) -> float:
@@ -303,7 +312,8 @@ def waveform_features(frame: ChannelFrame, waveforms: list[Waveform]) -> npt.NDA
         rel = w.strength / top
         others = [o.strength / top for o in waveforms if o is not w and o.apex.coherence >= FOCUSED]
         near = [o for o in waveforms if o is not w and o.apex.coherence >= FOCUSED
-                and math.hypot(o.apex.lateral_m - w.apex.lateral_m, o.apex.axial_m - w.apex.axial_m) <= LEAD_REACH_M]
+                and math.hypot(o.apex.lateral_m - w.apex.lateral_m, o.apex.axial_m - w.apex.axial_m) <= LEAD_REACH_M
+                and LEAD_STRENGTH_RATIO * w.strength <= o.strength <= w.strength / LEAD_STRENGTH_RATIO]
         ahead = max((_leads(w, o, xe) for o in near), default=0.0)
         behind = max((_leads(o, w, xe) for o in near), default=0.0)
         rows.append([
