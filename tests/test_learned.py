@@ -39,6 +39,7 @@ from hil.tracking.learned.detector import MODELS_DIR, LearnedDetector, ProximalR
 from hil.tracking.learned.model import (
     ModelConfig,
     PANet,
+    RawDetection,
     decode,
     encode_targets,
     evidence_at,
@@ -49,9 +50,11 @@ from hil.tracking.learned.model import (
 from hil.tracking.learned.train import TrainConfig, train
 from hil.tracking.learned.waveforms import (
     FEATURES,
+    HEAD_HARD_FRAMES,
     Waveform,
     WaveformHead,
     _lead_m,
+    _own_place,
     _targets,
     companion_search,
     fit_head,
@@ -350,6 +353,40 @@ def test_companion_search_finds_the_source_a_bright_reflection_hides() -> None:
     # the reflection's own frame without the source: nothing focused beside it
     alone = _frame([art], snr_db=2.0)
     assert companion_search(baseband(alone, band), alone, band, _placed(alone, *art.label_m, (0.1, 0.6))) is None
+
+
+def test_a_peak_whose_patch_walked_to_a_brighter_neighbour_keeps_its_own_waveform() -> None:
+    """The network's peak on a reflection 5 mm from the tip; its patch went to the tip: look again there.
+
+    This checks the decision (a waveform there or not, no second look far beyond the edge); in this
+    clean frame a patch on the raw data would find the reflection too, so it does not show that the
+    subtraction is needed (the companion test does, for its search).
+    """
+    tip = Sphere(2e-3, 40e-3, 1.5e-3, 1.0)
+    art = ReflectionArtifact.from_reflector(tip, 6e-3, 39e-3, 0.95)
+    half_aperture = 32 * 0.3e-3
+    peak = RawDetection(1, art.label_m[0], art.label_m[1], 0.5)
+    for absorbers, expect_own in (([tip, art], True), ([tip], False)):
+        frame = _frame(absorbers, snr_db=2.0)
+        band = placement_band(frame)
+        iq = baseband(frame, band)
+        walked_to = fine_apex(iq, frame, band, tip.lateral_m, tip.axial_m)
+        own = _own_place(iq, frame, band, peak, walked_to, half_aperture)
+        if expect_own:
+            assert own is not None
+            assert math.hypot(own.lateral_m - art.label_m[0], own.axial_m - art.label_m[1]) < 1e-3
+        else:                                    # nothing at the peak's place once the tip is taken out
+            assert own is None
+    # a peak beyond the array's edge plus OWN_EDGE_M: its walk is the arc search's job, no second look
+    far = RawDetection(1, 20e-3, 40e-3, 0.5)
+    assert _own_place(iq, frame, band, far, walked_to, half_aperture) is None
+
+
+def test_the_cli_default_of_hard_head_frames_is_the_library_one() -> None:
+    import inspect
+
+    from hil.cli import train as train_cli
+    assert inspect.signature(train_cli).parameters["head_hard_frames"].default == HEAD_HARD_FRAMES
 
 
 def test_a_source_leads_its_reflection_on_every_element() -> None:

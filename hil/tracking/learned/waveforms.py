@@ -106,14 +106,24 @@ def _covered(w: Waveform, d: RawDetection, frame: ChannelFrame) -> bool:
     return abs(d.first_arrival_s - t0) * frame.sound_speed_m_s < SEARCH.radial_m
 
 
+def _element_lateral_m(frame: ChannelFrame) -> npt.NDArray[np.float64]:
+    n = frame.n_channels
+    xe: npt.NDArray[np.float64] = (np.arange(n, dtype=np.float64) - (n - 1) / 2) * frame.element_pitch_m
+    return xe
+
+
 def _receive_gain(frame: ChannelFrame, lateral_m: float, axial_m: float) -> float:
     """Sum over elements of directivity x obliquity / distance: what a unit absorber there gives."""
-    n = frame.n_channels
-    xe = (np.arange(n) - (n - 1) / 2) * frame.element_pitch_m
-    dx = lateral_m - xe
+    dx = lateral_m - _element_lateral_m(frame)
     rho = np.maximum(np.hypot(dx, axial_m), 1e-6)
     directivity = np.abs(np.sinc(ELEMENT_WIDTH_M * DEFAULT_CENTRE_FREQUENCY_HZ / frame.sound_speed_m_s * dx / rho))
     return float(np.sum(directivity * np.maximum(axial_m / rho, 0.0) / rho))
+
+
+def _implied_strength(frame: ChannelFrame, apex: Apex) -> float:
+    """The absorber strength an apex's image peak implies once directivity and spreading are divided out."""
+    gain = _receive_gain(frame, apex.lateral_m, apex.axial_m)
+    return apex.magnitude / gain if gain > 0 else 0.0
 
 
 def placement_band(frame: ChannelFrame) -> Band:
@@ -146,8 +156,7 @@ def locate_waveforms(frame: ChannelFrame, peaks: list[RawDetection], out: torch.
             if own is not None:
                 # the peak's evidence stays at its own place; the apex its patch walked to is kept beside it
                 if _nearest(found, apex) is None:
-                    t = float(first_arrival_s(apex.lateral_m, apex.axial_m, frame.sound_speed_m_s, cfg))
-                    found.append(Waveform(apex, (apex.lateral_m, apex.axial_m), t, [0.0, 0.0], 0, companion=True))
+                    found.append(_beside(apex, frame, cfg))
                 apex = own
             hit = _nearest(found, apex)
             if hit is None:
@@ -159,18 +168,19 @@ def locate_waveforms(frame: ChannelFrame, peaks: list[RawDetection], out: torch.
         hit.peaks += 1
     for w in found:
         _measure(w, iq, frame, band, out, cfg)
-        if w.peaks == 0:
-            w.evidence = [max(a, b) for a, b in zip(w.evidence, w.apex_evidence, strict=True)]
     lone = _lone_artifact(found)
     if lone is not None:
-        beside = companion_search(iq, frame, band, lone)
-        if beside is not None and _nearest(found, beside) is None:
-            t = float(first_arrival_s(beside.lateral_m, beside.axial_m, frame.sound_speed_m_s, cfg))
-            w = Waveform(beside, (beside.lateral_m, beside.axial_m), t, [0.0, 0.0], 0, companion=True)
-            _measure(w, iq, frame, band, out, cfg)
-            w.evidence = list(w.apex_evidence)
-            found.append(w)
+        hidden = companion_search(iq, frame, band, lone)
+        if hidden is not None and _nearest(found, hidden) is None:
+            found.append(_beside(hidden, frame, cfg))
+            _measure(found[-1], iq, frame, band, out, cfg)
     return found
+
+
+def _beside(apex: Apex, frame: ChannelFrame, cfg: ModelConfig) -> Waveform:
+    """A waveform found beside another rather than from its own network peak (evidence: `_measure`'s)."""
+    t = float(first_arrival_s(apex.lateral_m, apex.axial_m, frame.sound_speed_m_s, cfg))
+    return Waveform(apex, (apex.lateral_m, apex.axial_m), t, [0.0, 0.0], 0, companion=True)
 
 
 WALK_M = 2.5e-3            # a peak's patch that ends farther than this from the peak has walked
@@ -210,12 +220,13 @@ def _own_place(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, d
 def _measure(w: Waveform, iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, out: torch.Tensor,
              cfg: ModelConfig) -> None:
     """What the head reads besides the network's peaks: implied strength, reflection fit, heat at the apex."""
-    gain = _receive_gain(frame, w.apex.lateral_m, w.apex.axial_m)
-    w.strength = w.apex.magnitude / gain if gain > 0 else 0.0
+    w.strength = _implied_strength(frame, w.apex)
     coh = reflection_coherence(iq, frame, band, w.apex.lateral_m, w.apex.axial_m)
     best = int(np.argmax(coh))
     w.reflection = (float(coh[best] - coh[0]), REFLECTION_SHIFTS_M[best])
     w.apex_evidence = evidence_at(out, w.apex.lateral_m, w.apex.axial_m, frame.sound_speed_m_s, cfg)
+    if w.peaks == 0:            # found beside another: the network's evidence is its heat at the apex
+        w.evidence = [max(a, b) for a, b in zip(w.evidence, w.apex_evidence, strict=True)]
 
 
 def _lone_artifact(waveforms: list[Waveform], reach_m: float = 15e-3) -> Waveform | None:
@@ -268,9 +279,7 @@ def companion_search(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: B
     apex = fine_apex(q, frame, band, float(lat.flat[k]), float(ax.flat[k]), SEARCH)
     if apex.coherence < FOCUSED or apex.magnitude < COMPANION_RELATIVE * w.apex.magnitude:
         return None
-    gain = _receive_gain(frame, apex.lateral_m, apex.axial_m)
-    strength = apex.magnitude / gain if gain > 0 else 0.0
-    return apex if strength >= COMPANION_STRENGTH * w.strength else None
+    return apex if _implied_strength(frame, apex) >= COMPANION_STRENGTH * w.strength else None
 
 
 def _lead_m(a: Waveform, b: Waveform, element_lateral_m: npt.NDArray[np.float64]) -> float:
@@ -306,7 +315,7 @@ def waveform_features(frame: ChannelFrame, waveforms: list[Waveform]) -> npt.NDA
     strongest = max(waveforms, key=lambda w: w.strength)
     top = max(strongest.strength, 1e-12)
     half_aperture = frame.n_channels * frame.element_pitch_m / 2
-    xe = ((np.arange(frame.n_channels) - (frame.n_channels - 1) / 2) * frame.element_pitch_m).astype(np.float64)
+    xe = _element_lateral_m(frame)
     rows = []
     for w in waveforms:
         rel = w.strength / top
@@ -430,7 +439,7 @@ def fit_head(weights: Path, n_frames: int = 8000, seed: int = 777, match_mm: flo
         shards.append(render_shard(ProbeGeometry(), det.config.variant, seed, 1, hard_frames, keep=in_stratum))
     xs: list[npt.NDArray[np.float32]] = []
     ys: list[int] = []
-    frame_of_row: list[tuple[int, bool]] = []               # (shard, in the stratum) per waveform
+    row_in_stratum: list[bool] = []                         # per waveform: its frame is in the hard stratum
     natural_in_stratum = 0
     for k, shard in enumerate(shards):
         for f in range(shard.n_frames):
@@ -446,9 +455,9 @@ def fit_head(weights: Path, n_frames: int = 8000, seed: int = 777, match_mm: flo
             natural_in_stratum += int(hard and k == 0)
             xs.append(waveform_features(frame, waves))
             ys.extend(_targets(labels, waves, match_mm * 1e-3))
-            frame_of_row.extend([(k, hard)] * len(waves))
+            row_in_stratum.extend([hard] * len(waves))
     stratum_weight = natural_in_stratum / (natural_in_stratum + hard_frames) if hard_frames > 0 else 1.0
-    w = np.asarray([stratum_weight if hard else 1.0 for _, hard in frame_of_row], dtype=np.float32)
+    w = np.where(np.asarray(row_in_stratum, dtype=bool), stratum_weight, 1.0).astype(np.float32)
     x = np.concatenate(xs)
     y = np.asarray(ys, dtype=np.int64)
     if y.size < 20 or np.bincount(y, minlength=3)[0] < 10:
