@@ -53,6 +53,7 @@ from hil.tracking.learned.waveforms import (
     HEAD_HARD_FRAMES,
     Waveform,
     WaveformHead,
+    _edge_position,
     _lead_m,
     _own_place,
     _targets,
@@ -401,6 +402,17 @@ def test_a_source_leads_its_reflection_on_every_element() -> None:
         reflection = Waveform(Apex(*art.label_m, 1.0, 1.0), (0.0, 0.0), 0.0, [0.0, 1.0], 1,
                               reflection=(0.1, art.shift_m))
         assert _lead_m(source, reflection, xe) >= 0.0 > _lead_m(reflection, source, xe) - 1e-9
+
+
+def test_edge_position_says_how_far_beyond_the_nearer_edge_an_apex_lies() -> None:
+    half = 9.6e-3                                   # 64 elements of 0.3 mm
+    centre = _edge_position(Apex(0.0, 40e-3, 1.0, 1.0), half)
+    assert centre == pytest.approx((0.0, -0.96))
+    beyond = _edge_position(Apex(-13.6e-3, 40e-3, 1.0, 1.0), half)
+    assert beyond == pytest.approx((0.1, 0.4))     # 4 mm beyond the left edge at 40 mm depth
+    assert _edge_position(Apex(13.6e-3, 40e-3, 1.0, 1.0), half) == pytest.approx(beyond)
+    assert _edge_position(Apex(74e-3, 20e-3, 1.0, 1.0), half) == (3.0, 3.0)   # clipped far beyond
+    assert _edge_position(Apex(0.0, 20e-3, 1.0, 1.0), half) == pytest.approx(centre)  # under the array: no depth
 
 
 def test_locate_waveforms_merges_the_networks_ridge_into_one_waveform() -> None:

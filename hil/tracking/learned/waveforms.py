@@ -66,7 +66,8 @@ SEARCH = ApexSearch()
 FEATURES = ("source_evidence", "artifact_evidence", "coherence", "relative_strength", "log_relative_strength",
             "depth_behind_strongest", "outside_aperture", "axial", "peaks_merged", "other_waveforms",
             "strongest_other", "reflection_gain", "reflection_shift", "apex_source_evidence",
-            "apex_artifact_evidence", "companion", "ahead_of_other", "behind_other")
+            "apex_artifact_evidence", "companion", "ahead_of_other", "behind_other", "beyond_edge_angle",
+            "from_edge")
 FOCUSED = SEARCH.focused  # coherence above which a waveform counts as one
 LEAD_REACH_M = 15e-3      # other waveforms this near are asked whether one leads the other on every element
 LEAD_SLACK_M = 0.5e-3     # ... up to this much behind on some element (the fitted curves are not exact)
@@ -308,6 +309,19 @@ def _arrival_path_m(w: Waveform, element_lateral_m: npt.NDArray[np.float64]) -> 
     return path
 
 
+def _edge_position(apex: Apex, half_aperture_m: float) -> tuple[float, float]:
+    """Where the apex lies against the array's nearer edge: (how far beyond it over the depth, 0 under
+    the array; the signed distance from it in 10 mm, negative under the array).
+
+    How well an apex is placed depends on how much of its arrival curve the array records: the
+    curvature of a waveform whose apex lies 3 mm beyond the edge at 40 mm depth is seen nearly
+    whole, that of one 50 mm beyond is not. The head had only inside/outside, and so gave the
+    first kind the doubt the second earns (P(nothing) up to 0.98 for a tip placed within 0.05 mm).
+    """
+    beyond_m = abs(apex.lateral_m) - half_aperture_m
+    return (min(max(beyond_m / max(apex.axial_m, 1e-3), 0.0), 3.0), min(max(beyond_m / 10e-3, -1.0), 3.0))
+
+
 def waveform_features(frame: ChannelFrame, waveforms: list[Waveform]) -> npt.NDArray[np.float32]:
     """(waveforms, len(FEATURES)) in the order of `FEATURES`."""
     if not waveforms:
@@ -331,6 +345,7 @@ def waveform_features(frame: ChannelFrame, waveforms: list[Waveform]) -> npt.NDA
             float(abs(w.apex.lateral_m) > half_aperture), w.apex.axial_m / 0.1, min(w.peaks, 6) / 6,
             min(len(others), 3) / 3, max(others, default=0.0), w.reflection[0], w.reflection[1] / 15e-3,
             *w.apex_evidence, float(w.companion), ahead, behind,
+            *_edge_position(w.apex, half_aperture),
         ])
     return np.asarray(rows, dtype=np.float32)
 
