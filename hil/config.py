@@ -87,7 +87,7 @@ class ValiditySpec(_Model):
 
 
 class TrackingSpec(_Model):
-    detector: str = Field("das", description="a registered detector name")
+    detector: str = Field("amplitude_aware", description="a registered detector name")
     selection: SelectionSpec = SelectionSpec()
     validity: ValiditySpec = ValiditySpec()
 

@@ -19,7 +19,7 @@ approach:
   speed_mm_s: 50
   accel_mm_s2: 500
 tracking:
-  detector: das
+  detector: amplitude_aware       # the study's learned detector; `das` in lateral_sweep_das.yaml
   selection: {score_weight: 0.4, amplitude_weight: 0.6}
   validity: {window_frames: 5, min_score: 0.7, max_motion_mm: 10}
 watchdog:

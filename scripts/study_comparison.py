@@ -20,7 +20,7 @@ from pathlib import Path
 
 RIGS = ("protocols/sim_rig.yaml", "protocols/sim_rig_clutter.yaml")
 PROTOCOLS = {
-    "amplitude_aware": "protocols/lateral_sweep_amplitude_aware.yaml",
+    "amplitude_aware": "protocols/lateral_sweep.yaml",
     "point_source + proximal": "protocols/lateral_sweep_point_source_proximal.yaml",
 }
 

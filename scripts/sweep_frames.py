@@ -36,7 +36,7 @@ BRIGHT = 0.77        # Table I's bright artifacts: 0.77-1.05
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rig", type=Path, default=ROOT / "protocols" / "sim_rig.yaml")
-    p.add_argument("--protocol", type=Path, default=ROOT / "protocols" / "lateral_sweep_amplitude_aware.yaml")
+    p.add_argument("--protocol", type=Path, default=ROOT / "protocols" / "lateral_sweep.yaml")
     p.add_argument("--detector", default=None, help="default: the protocol's tracking.detector")
     p.add_argument("--frames", type=int, default=6000)
     p.add_argument("--seed", type=int, default=102)

@@ -125,7 +125,7 @@ def test_report_writes_markdown_and_figures(run, tmp_path):
     assert result.exit_code == 0, result.output
     text = (out / "report.md").read_text()
     assert "| run | detector | validity rule |" in text
-    assert text.count("| das | with |") == 2 and text.count("| das | without |") == 2
+    assert text.count("| amplitude_aware | with |") == 2 and text.count("| amplitude_aware | without |") == 2
     pngs = sorted(out.glob("*.png"))
     assert len(pngs) == 6
     for png in pngs:

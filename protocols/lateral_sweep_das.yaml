@@ -2,7 +2,8 @@
 # tip, 38 mm each way along the probe's lateral axis at 9 mm/s, centred at 40 mm depth, with the
 # laser at 10 Hz and 750 nm. The path is planned in the probe frame and moved into the robot's
 # base frame with the calibration in force (or the rig's nominal probe pose).
-name: lateral_sweep_amplitude_aware
+# The same sweep tracked by the delay-and-sum baseline (the default of `hil run` until 2026-12-15).
+name: lateral_sweep_das
 description: 7 back-and-forth lateral sweeps of 38 mm at 9 mm/s, 40 mm deep, 10 Hz / 750 nm
 laser:
   prf_hz: 10
@@ -19,7 +20,7 @@ approach:
   speed_mm_s: 50
   accel_mm_s2: 500
 tracking:
-  detector: amplitude_aware
+  detector: das
   selection: {score_weight: 0.4, amplitude_weight: 0.6}
   validity: {window_frames: 5, min_score: 0.7, max_motion_mm: 10}
 watchdog:
