@@ -68,7 +68,11 @@ def run(
 
 
 def _abort_on_sigterm() -> None:
-    """SIGTERM gets the same clean abort as Ctrl-C: emission off, robot stopped, recording finished."""
+    """SIGTERM and SIGINT (Ctrl-C) get the same clean abort: emission off, robot stopped, recording finished.
+
+    SIGINT too, not left to Python's default: a process started in the background by a
+    non-interactive shell inherits SIGINT as ignored, and then `kill -INT` would not stop the run.
+    """
     import signal
 
     from hil.acquisition import OperatorInterrupt
@@ -77,6 +81,7 @@ def _abort_on_sigterm() -> None:
         raise OperatorInterrupt(signal.Signals(signum).name)
 
     signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
 
 
 def _print_summary(report: dict[str, Any], out_dir: Path, cause: str | None, wall_s: float) -> None:

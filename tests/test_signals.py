@@ -21,14 +21,19 @@ def _stamp(header) -> int:
     return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
 
 
-def start_run(tmp_path: Path) -> tuple[subprocess.Popen, Path]:
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # as a non-interactive shell's background job inherits it
+
+
+def start_run(tmp_path: Path, sigint_ignored: bool = False) -> tuple[subprocess.Popen, Path]:
     protocol = yaml.safe_load((ROOT / "protocols" / "lateral_sweep.yaml").read_text())
     protocol["sweep"].update(cycles=1, length_mm=30.0)
     (tmp_path / "p.yaml").write_text(yaml.safe_dump(protocol))
     out = tmp_path / "out"
     proc = subprocess.Popen(
         [sys.executable, "-m", "hil.cli", "run", str(tmp_path / "p.yaml"), "--out", str(out), "--realtime",
-         "--quiet"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+         "--quiet"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        preexec_fn=_ignore_sigint if sigint_ignored else None)
     mcap = out / "recording.mcap"
     deadline = time.monotonic() + 60
     while not mcap.exists():
@@ -38,9 +43,11 @@ def start_run(tmp_path: Path) -> tuple[subprocess.Popen, Path]:
     return proc, mcap
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_signal_is_a_clean_abort(tmp_path, read_mcap, sig):
-    proc, mcap = start_run(tmp_path)
+@pytest.mark.parametrize(("sig", "inherited_ignored"),
+                         [(signal.SIGINT, False), (signal.SIGTERM, False), (signal.SIGINT, True)],
+                         ids=["SIGINT", "SIGTERM", "SIGINT-inherited-ignored"])
+def test_signal_is_a_clean_abort(tmp_path, read_mcap, sig, inherited_ignored):
+    proc, mcap = start_run(tmp_path, sigint_ignored=inherited_ignored)
     time.sleep(2.5)  # into the sweep: approach and lead-in take about 1 s
     proc.send_signal(sig)
     out, _ = proc.communicate(timeout=30)
