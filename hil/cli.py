@@ -127,7 +127,7 @@ def bench(
     soak_minutes: Annotated[float, typer.Option(help="also soak: this many minutes of --realtime sweeps")] = 0.0,
     rerun: Annotated[bool, typer.Option("--rerun", help="also time the .rrd writing apart from a run")] = False,
     inference: Annotated[bool, typer.Option("--inference", help="also time the learned detector beside "
-                                            "delay-and-sum on Table I frames (batch 1, 2 torch threads)")] = False,
+                                            "delay-and-sum on Table I frames (batch 1, one torch thread)")] = False,
     json_out: Annotated[Path | None, typer.Option("--json", help="write the figures as JSON")] = None,
 ) -> None:
     """Measure the forward model, the detector and a whole simulated protocol run."""
