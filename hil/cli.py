@@ -61,13 +61,13 @@ def run(
         prepared = prepare_run(request)
     except ConfigError as exc:
         raise _bad_input(str(exc)) from None
-    _abort_on_sigterm()
+    _abort_on_signals()
     result = execute_run(prepared, console=None if quiet else console)
     _print_summary(result.report, result.out_dir, result.cause, result.wall_s)
     raise typer.Exit(EXIT_FAILED if result.cause else EXIT_OK)
 
 
-def _abort_on_sigterm() -> None:
+def _abort_on_signals() -> None:
     """SIGTERM and SIGINT (Ctrl-C) get the same clean abort: emission off, robot stopped, recording finished.
 
     SIGINT too, not left to Python's default: a process started in the background by a
