@@ -37,6 +37,7 @@ from hil.tracking.learned.dataset import (
 )
 from hil.tracking.learned.detector import MODELS_DIR, LearnedDetector, ProximalRule
 from hil.tracking.learned.model import (
+    InferencePlan,
     ModelConfig,
     PANet,
     RawDetection,
@@ -538,12 +539,16 @@ def test_inference_graph_gives_the_training_graph_outputs() -> None:
         reference = net(x)
     with pytest.raises(ValueError, match="fold_batch_norms"):
         temporal_as_2d(net)
+    with pytest.raises(ValueError, match="temporal_as_2d"):
+        InferencePlan(net)
     temporal_as_2d(fold_batch_norms(net))
     assert net.temporal_2d
     with torch.inference_mode():
         fast = net(x)
+        planned = InferencePlan(net)(x)
     assert fast.shape == reference.shape
     assert torch.allclose(fast, reference, atol=1e-4, rtol=1e-4)
+    assert torch.equal(planned, fast)           # the same kernels on the same weights: bit for bit
 
 
 def test_sweep_frames_script_counts_the_frames_where_the_tip_is_lost() -> None:

@@ -32,6 +32,7 @@ from hil.tracking.amplitude import signal_amplitude
 from hil.tracking.coherent import baseband
 from hil.tracking.detection import Detection, DetectionLabel, Detector
 from hil.tracking.learned.model import (
+    InferencePlan,
     ModelConfig,
     PANet,
     RawDetection,
@@ -93,6 +94,7 @@ class LearnedDetector:
         fold_batch_norms(model)           # inference only: about 15 % of the network's time
         temporal_as_2d(model)             # inference only: 2-14 % more
         self.model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        self.forward = InferencePlan(self.model)   # inference only: 9-13 % off the network, the same outputs
         self._lock = threading.Lock()
         # the baseband's thread (with a head only; the executor starts it on the first submit)
         self._side = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="hil-baseband")
@@ -102,7 +104,7 @@ class LearnedDetector:
         """The network's output (4, rows, lateral) for one frame."""
         x = prepare_samples(frame.samples, frame.fs_hz, frame.t0_s, self.config)
         with self._lock, torch.inference_mode():
-            out: torch.Tensor = self.model(torch.from_numpy(x)[None, None])[0]
+            out: torch.Tensor = self.forward(torch.from_numpy(x)[None, None])[0]
         return out
 
     def network(self, frame: ChannelFrame) -> tuple[torch.Tensor, list[RawDetection]]:
@@ -199,7 +201,7 @@ def bench_inference(detector_names: tuple[str, ...] = ("amplitude_aware", "das")
             with torch.inference_mode():
                 for _ in range(n_frames):
                     t = time.perf_counter()
-                    det.model(x)
+                    det.forward(x)
                     net.append(time.perf_counter() - t)
             row["network_median_ms"] = 1e3 * statistics.median(net)
         figures[name] = {k: round(v, 3) for k, v in row.items()}

@@ -43,6 +43,7 @@ import torch.nn.functional as F
 from torch import nn
 
 __all__ = [
+    "InferencePlan",
     "ModelConfig",
     "PANet",
     "RawDetection",
@@ -211,6 +212,70 @@ def temporal_as_2d(model: PANet) -> PANet:
     model.head = as_2d(model.head)  # type: ignore[assignment]
     model.temporal_2d = True
     return model
+
+
+_ConvStep = tuple[torch.Tensor, torch.Tensor | None, tuple[int, ...], tuple[int, ...], bool]
+
+
+class InferencePlan:
+    """A `PANet` prepared by `fold_batch_norms` and `temporal_as_2d`, run as plain `F.conv2d` calls.
+
+    Why: the same kernels on the same weights, without the modules' dispatch around each of the
+    ~40 layers a frame (hooks, `Sequential` iteration, attribute lookups). 5 interleaved rounds of
+    100 Table I frames here: 3.99 ms against 4.39 ms for the modules (the host in its slow state);
+    bit-identical outputs. Inference only: the plan holds the model's weights, not copies, and
+    knows nothing of training.
+    """
+
+    def __init__(self, model: PANet) -> None:
+        if not model.temporal_2d:
+            raise ValueError("InferencePlan needs the inference graph: fold_batch_norms, then temporal_as_2d")
+        self.cfg = model.cfg
+
+        def steps(seq: nn.Module) -> list[_ConvStep]:
+            layers = [layer for layer in (seq if isinstance(seq, nn.Sequential) else [seq])
+                      if not isinstance(layer, nn.Identity)]
+            out: list[_ConvStep] = []
+            for k, layer in enumerate(layers):
+                if isinstance(layer, nn.Conv2d):
+                    relu = k + 1 < len(layers) and isinstance(layers[k + 1], nn.ReLU)
+                    bias = layer.bias.detach() if layer.bias is not None else None
+                    out.append((layer.weight.detach(), bias, tuple(layer.stride), tuple(layer.padding),  # type: ignore[arg-type]
+                                relu))
+                elif not isinstance(layer, nn.ReLU):
+                    raise ValueError(f"InferencePlan cannot run {type(layer).__name__}")
+            return out
+
+        self.stem, self.lateral = steps(model.stem), steps(model.lateral)
+        self.fold, self.local = steps(model.fold), steps(model.local)
+        self.down = [steps(block) for block in model.down]
+        self.bottom, self.merge, self.head = steps(model.bottom), steps(model.merge), steps(model.head)
+
+    @staticmethod
+    def _run(steps: list[_ConvStep], y: torch.Tensor) -> torch.Tensor:
+        for weight, bias, stride, padding, relu in steps:
+            y = F.conv2d(y, weight, bias, stride, padding)
+            if relu:
+                y = torch.relu_(y)
+        return y
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 1, S, C) counts -> (B, 4, rows, lateral), as `PANet.forward`."""
+        run = self._run
+        scale = x.abs().amax(dim=(2, 3), keepdim=True).clamp_min(1e-12)
+        y = run(self.stem, x / scale).contiguous(memory_format=torch.channels_last)
+        y = run(self.lateral, y)
+        b, c, r, w = y.shape
+        y = y.permute(0, 2, 3, 1).reshape(b, r, w * c).transpose(1, 2)[:, :, None, :]   # as PANet.forward's 2-D path
+        y = run(self.local, run(self.fold, y))
+        skips = [y]
+        for block in self.down:
+            skips.append(run(block, skips[-1]))
+        z = run(self.bottom, skips[-1])
+        for skip in reversed(skips[:-1]):
+            z = skip + _upsample(z, skip.shape[-1])
+        out = run(self.head, run(self.merge, z))
+        return out.reshape(b, 4, self.cfg.n_lateral, r).transpose(2, 3)
 
 
 def fold_batch_norms(model: nn.Module) -> nn.Module:
