@@ -129,8 +129,12 @@ def run_benchmarks(n_frames: int, protocol_path: Path, realtime: bool = False, s
     table.add_row("delay-and-sum detector", f"{das['median_ms']:.2f} ms/frame median, {das['p95_ms']:.2f} p95")
     for name, row in figures.get("inference", {}).items():
         extra = f"; the network alone {row['network_median_ms']:.2f} ms" if "network_median_ms" in row else ""
+        spread = ""
+        if len(row["pass_median_ms"]) > 1:
+            spread = f" (passes {min(row['pass_median_ms']):.2f}-{max(row['pass_median_ms']):.2f})"
         table.add_row(f"{name}, Table I frames (sound speed varies)",
-                      f"{row['median_ms']:.2f} ms/frame median, {row['p95_ms']:.2f} p95{extra}")
+                      f"{row['median_ms']:.2f} ms/frame median over {row['frames']} frames{spread}, "
+                      f"{row['p95_ms']:.2f} p95{extra}")
     fast = figures.get("protocol_fast")
     if fast and fast.get("rerun_write_s") is not None:
         table.add_row("writing the .rrd after the fast run",

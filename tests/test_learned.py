@@ -568,3 +568,14 @@ def test_sweep_frames_script_counts_the_frames_where_the_tip_is_lost() -> None:
     assert lost("--miss-mm", "1e-9") == (24, 24)         # no estimate is within a nanometre of the truth
     n_lost, n = lost()
     assert n == 24 and n_lost <= 2                       # the detector keeps the tip on nearly every frame
+
+
+def test_bench_inference_times_every_pass_and_stops_at_its_budget() -> None:
+    from hil.tracking.learned.detector import bench_inference
+
+    full = bench_inference(("amplitude_aware",), n_frames=12, rounds=2, budget_s=60.0)["amplitude_aware"]
+    assert full["frames"] == 24 and len(full["pass_median_ms"]) == 2
+    assert min(full["pass_median_ms"]) > 0 and 0 < full["median_ms"] <= full["p95_ms"]
+    assert full["network_median_ms"] > 0
+    one = bench_inference(("amplitude_aware",), n_frames=12, rounds=5, budget_s=0.0)["amplitude_aware"]
+    assert one["frames"] == 12 and len(one["pass_median_ms"]) == 1       # the budget spent after a pass

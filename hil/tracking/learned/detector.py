@@ -22,6 +22,7 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -166,8 +167,15 @@ class ProximalRule:
 
 
 def bench_inference(detector_names: tuple[str, ...] = ("amplitude_aware", "das"), n_frames: int = 200,
-                    seed: int = 0, threads: int = 1) -> dict[str, dict[str, float]]:
+                    seed: int = 0, threads: int = 1, rounds: int = 5,
+                    budget_s: float = 10.0) -> dict[str, dict[str, Any]]:
     """ms per frame (median, p95) of each detector's `detect` on Table I frames (64 x 1024), same run.
+
+    Each detector passes over the frames up to `rounds` times, and stops early once it has used
+    `budget_s` (delay-and-sum, 0.2 s a frame, takes one pass). Why rounds: this host slows by a
+    third for seconds at a time, whatever it runs (a pass of 200 frames takes one second, and
+    one pass in three or four lands in such a spell); the median over the passes' frames is the
+    typical frame, and the passes' own medians, reported too, show the spells.
 
     The learned detectors run with `threads` torch threads (with 1, as by default, their baseband
     runs on a second thread meanwhile); for them also the network alone (batch 1, `inference_mode`).
@@ -182,19 +190,27 @@ def bench_inference(detector_names: tuple[str, ...] = ("amplitude_aware", "das")
     data = render_frames(geometry, scenes, rng)
     frames = [ChannelFrame(data[i], geometry.fs_hz, s.sound_speed_m_s, geometry.pitch_m, 0.0, i, i, 0)
               for i, s in enumerate(scenes)]
-    figures: dict[str, dict[str, float]] = {}
+    figures: dict[str, dict[str, Any]] = {}
     for name in detector_names:
         det = make_detector(name)
         torch.set_num_threads(threads)          # after the detector's own default
         for f in frames[:10]:
             det.detect(f)
-        times = []
-        for f in frames:
-            t = time.perf_counter()
-            det.detect(f)
-            times.append(time.perf_counter() - t)
+        times: list[float] = []
+        passes: list[float] = []
+        start = time.perf_counter()
+        while len(passes) < max(rounds, 1) and not (passes and time.perf_counter() - start > budget_s):
+            this_pass = []
+            for f in frames:
+                t = time.perf_counter()
+                det.detect(f)
+                this_pass.append(time.perf_counter() - t)
+            passes.append(1e3 * statistics.median(this_pass))
+            times.extend(this_pass)
         times.sort()
-        row = {"median_ms": 1e3 * statistics.median(times), "p95_ms": 1e3 * times[int(0.95 * (len(times) - 1))]}
+        row: dict[str, Any] = {"median_ms": round(1e3 * statistics.median(times), 3),
+                               "p95_ms": round(1e3 * times[int(0.95 * (len(times) - 1))], 3),
+                               "frames": len(times), "pass_median_ms": [round(v, 3) for v in passes]}
         if isinstance(det, LearnedDetector):
             net = []
             x = torch.from_numpy(data[0].astype(np.float32))[None, None]
@@ -203,6 +219,6 @@ def bench_inference(detector_names: tuple[str, ...] = ("amplitude_aware", "das")
                     t = time.perf_counter()
                     det.forward(x)
                     net.append(time.perf_counter() - t)
-            row["network_median_ms"] = 1e3 * statistics.median(net)
-        figures[name] = {k: round(v, 3) for k, v in row.items()}
+            row["network_median_ms"] = round(1e3 * statistics.median(net), 3)
+        figures[name] = row
     return figures
