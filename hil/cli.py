@@ -276,7 +276,8 @@ def detect(
     frames: Annotated[Path, typer.Argument(metavar="FRAMES.npz", help="channel_data [N, samples, channels], fs_hz, "
                                            "sound_speed_m_s, element_pitch_m, optional t0_s")],
     out: Annotated[Path, typer.Option(help="DETECTIONS.jsonl to write, one line per frame")],
-    detector: Annotated[str, typer.Option(help="detector name (registry)")] = "amplitude_aware",
+    detector: Annotated[str, typer.Option(help="detector name (registry), or a torch.export .pt2 program")] = (
+        "amplitude_aware"),
 ) -> None:
     """Run a detector and the selection rule on recorded frames."""
     from hil.tracking.learned.commands import detect_command
@@ -289,7 +290,7 @@ def evaluate(
     data: Annotated[Path | None, typer.Option(help="held-out test set (hil dataset); default: render one")] = None,
     frames: Annotated[int, typer.Option(help="frames to render when no --data is given")] = 1000,
     seed: Annotated[int, typer.Option(help="seed of the rendered test set")] = 12345,
-    detectors: Annotated[str, typer.Option(help="comma-separated detector names")] = (
+    detectors: Annotated[str, typer.Option(help="comma-separated detector names (or torch.export .pt2 programs)")] = (
         "amplitude_aware,point_source,point_source_proximal,das,proximal"),
     json_out: Annotated[Path | None, typer.Option("--json", help="write the figures as JSON")] = None,
 ) -> None:
@@ -385,7 +386,8 @@ def report(
 @app.command()
 def replay(
     run_path: Annotated[Path, typer.Argument(metavar="RUN", help="run folder or .mcap recording")],
-    detector: Annotated[str | None, typer.Option(help="registered detector (default: the recorded one)")] = None,
+    detector: Annotated[str | None, typer.Option(help="registered detector or a torch.export .pt2 program "
+                                                 "(default: the recorded one)")] = None,
     out: Annotated[Path | None, typer.Option(help="output folder (default RUN-replay-<detector>)")] = None,
     min_score: Annotated[float | None, typer.Option(help="validity: score needed in each window frame")] = None,
     window_frames: Annotated[int | None, typer.Option(help="validity: frames in the window")] = None,
@@ -403,7 +405,8 @@ def replay(
         raise _bad_input(str(exc)) from None
     validity = {k: v for k, v in (("min_score", min_score), ("window_frames", window_frames),
                                   ("max_motion_mm", max_motion_mm)) if v is not None}
-    out_dir = out or source.parent.with_name(f"{source.parent.name}-replay-{detector or 'same'}")
+    tag = Path(detector).stem if detector and detector.lower().endswith(".pt2") else detector or "same"
+    out_dir = out or source.parent.with_name(f"{source.parent.name}-replay-{tag}")
     t0 = time.perf_counter()
     with Progress(TextColumn("[bold]replaying"), BarColumn(), TextColumn("{task.completed}/{task.total} frames"),
                   TimeElapsedColumn(), console=console, transient=True) as bar:

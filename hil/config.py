@@ -87,7 +87,8 @@ class ValiditySpec(_Model):
 
 
 class TrackingSpec(_Model):
-    detector: str = Field("amplitude_aware", description="a registered detector name")
+    detector: str = Field("amplitude_aware", description="a registered detector name, or a torch.export program "
+                          "(.pt2) relative to the protocol file")
     selection: SelectionSpec = SelectionSpec()
     validity: ValiditySpec = ValiditySpec()
 

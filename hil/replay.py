@@ -163,6 +163,7 @@ def replay_run(source: Path, out_dir: Path, detector: str | None = None,
     from hil.recording.writer import Recorder
     from hil.rerun_log import write_rrd_beside
     from hil.scoring import score_recording, write_report
+    from hil.tracking.exported import is_exported
     from hil.tracking.registry import make_detector
     from hil.tracking.tracker import Tracker
 
@@ -174,6 +175,10 @@ def replay_run(source: Path, out_dir: Path, detector: str | None = None,
     tracking = protocol.tracking
     if detector is not None:
         tracking = tracking.model_copy(update={"detector": detector})
+    elif is_exported(tracking.detector):
+        # the protocol names the program relative to a protocol file the recording does not hold;
+        # the run recorded where it was
+        tracking = tracking.model_copy(update={"detector": metadata.get("hil.run", {}).get("detector", "")})
     if validity:
         unknown = set(validity) - set(type(tracking.validity).model_fields)
         if unknown:

@@ -1,8 +1,9 @@
-"""Detectors by name, as a protocol file names them."""
+"""Detectors by name, as a protocol file names them; or a `torch.export` program by its path (`exported.py`)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 
 from hil.config import ConfigError
 from hil.tracking.detection import Detector
@@ -50,8 +51,18 @@ DETECTORS: dict[str, Callable[[], Detector]] = {
 }
 
 
-def make_detector(name: str) -> Detector:
+def make_detector(name: str, base_dir: Path | None = None) -> Detector:
+    """The registered detector `name`, or the exported program at path `name` (relative to `base_dir`)."""
+    from hil.tracking.exported import EXPORTED_SUFFIX, ExportedDetector, is_exported
+
+    if is_exported(name):
+        path = Path(name).expanduser()
+        try:
+            return ExportedDetector(path if path.is_absolute() or base_dir is None else base_dir / path)
+        except ValueError as exc:
+            raise ConfigError(f"tracking.detector: {exc}") from None
     factory = DETECTORS.get(name)
     if factory is None:
-        raise ConfigError(f"tracking.detector: unknown detector {name!r} (allowed: {', '.join(DETECTORS)})")
+        raise ConfigError(f"tracking.detector: unknown detector {name!r} (allowed: {', '.join(DETECTORS)}, "
+                          f"or a torch.export program, a {EXPORTED_SUFFIX} file)")
     return factory()
