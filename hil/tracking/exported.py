@@ -18,7 +18,9 @@ guess):
 
 Amplitude and selection stay with the tracking layer (`signal_amplitude`, `select_tip`), as for
 every detector. A `.sha256` beside the file (the `sha256sum` format) is checked before loading,
-as for the shipped weights; the file's checksum goes into each recording's metadata.
+as for the shipped weights; the file's checksum goes into each recording's metadata. Load only
+programs you trust: torch 2.13's `torch.export.load` unpickles a program's custom objects without
+`weights_only`'s restriction, so a `.pt2` can run code; the `.sha256` pins the one you checked.
 """
 
 from __future__ import annotations
