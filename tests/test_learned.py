@@ -161,6 +161,21 @@ def test_training_a_few_steps_lowers_the_loss(tmp_path: Path) -> None:
         LearnedDetector(out)
 
 
+def test_training_is_reproducible_from_its_seed(tmp_path: Path) -> None:
+    write_dataset(tmp_path / "tiny", 24, seed=12, shard_frames=24)
+
+    def weights(seed: int, name: str) -> dict[str, torch.Tensor]:
+        cfg = TrainConfig(tmp_path / "tiny", tmp_path / name, seed=seed, epochs=1.0, batch_size=8, lr=3e-3,
+                          threads=1, width=32)
+        assert train(cfg) is not None
+        state: dict[str, torch.Tensor] = torch.load(tmp_path / name, weights_only=True)["state_dict"]
+        return state
+
+    first, again, other = weights(5, "a.pt"), weights(5, "b.pt"), weights(6, "c.pt")
+    assert all(torch.equal(first[k], again[k]) for k in first)                  # bit for bit
+    assert not all(torch.equal(first[k], other[k]) for k in first)
+
+
 # -- the shipped model -------------------------------------------------------------------------
 
 
