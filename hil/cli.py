@@ -128,13 +128,26 @@ def bench(
     rerun: Annotated[bool, typer.Option("--rerun", help="also time the .rrd writing apart from a run")] = False,
     inference: Annotated[bool, typer.Option("--inference", help="also time the learned detector beside "
                                             "delay-and-sum on Table I frames (batch 1, one torch thread)")] = False,
+    detectors: Annotated[str, typer.Option(help="with --inference: comma-separated detectors to time (registered "
+                                           "names or torch.export .pt2 programs)")] = "amplitude_aware,das",
     json_out: Annotated[Path | None, typer.Option("--json", help="write the figures as JSON")] = None,
 ) -> None:
     """Measure the forward model, the detector and a whole simulated protocol run."""
     from hil.bench import run_benchmarks
+    from hil.tracking.registry import make_detector
 
+    names = tuple(n.strip() for n in detectors.split(",") if n.strip())
+    if inference:
+        if not names:
+            raise _bad_input("--detectors: name at least one detector")
+        try:
+            for name in names:          # before minutes of benchmarks, not after them
+                make_detector(name)
+        except ConfigError as exc:
+            raise _bad_input(f"--detectors: {exc}") from None
     figures = run_benchmarks(frames, protocol_path, realtime=realtime, skip_run=skip_run,
-                             soak_minutes=soak_minutes, rerun=rerun, inference=inference, console=console)
+                             soak_minutes=soak_minutes, rerun=rerun, inference=inference, console=console,
+                             inference_detectors=names)
     if json_out:
         json_out.write_text(json.dumps(figures, indent=2) + "\n")
 

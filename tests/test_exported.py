@@ -179,3 +179,16 @@ def test_a_run_whose_program_breaks_the_contract_mid_run_ends_in_the_safe_state(
     assert [e.text.split(" ")[0] for e in events if e.code == "safe_stop"] == ["stop_emission", "stop_robot",
                                                                                "disarm_laser"]
     assert [e.text for e in events if e.code == "state"][-1].startswith("stopping -> safe")
+
+
+def test_hil_bench_times_an_exported_program_and_refuses_a_bad_name_first(tmp_path: Path) -> None:
+    program = _export(BrightestSample(), tmp_path / "toy.pt2")
+    figures = tmp_path / "bench.json"
+    result = runner.invoke(app, ["bench", "--skip-run", "--inference", "--frames", "12", "--detectors", str(program),
+                                 "--json", str(figures)])
+    assert result.exit_code == 0, result.output
+    (name, row), = json.loads(figures.read_text())["inference"].items()
+    assert name == str(program.resolve()) and row["frames"] == 60 and row["median_ms"] > 0
+    assert "network_median_ms" not in row                            # only the shipped network's is known
+    result = runner.invoke(app, ["bench", "--skip-run", "--inference", "--detectors", "das,nope"])
+    assert result.exit_code == 2 and "unknown detector 'nope'" in result.output
