@@ -172,10 +172,11 @@ def bench_inference(detector_names: tuple[str, ...] = ("amplitude_aware", "das")
     """ms per frame (median, p95) of each detector's `detect` on Table I frames (64 x 1024), same run.
 
     Each detector passes over the frames up to `rounds` times, and stops early once it has used
-    `budget_s` (delay-and-sum, 0.2 s a frame, takes one pass). Why rounds: this host slows by a
-    third for seconds at a time, whatever it runs (a pass of 200 frames takes one second, and
-    one pass in three or four lands in such a spell); the median over the passes' frames is the
-    typical frame, and the passes' own medians, reported too, show the spells.
+    `budget_s` (delay-and-sum, 0.2 s a frame, takes one pass). Why passes: this host slows by a
+    third or more for seconds at a time, whatever it runs, and a pass of 200 frames takes about a
+    second (87 passes back to back over two minutes had medians of 4.25-7.73 ms); the median over
+    the passes' frames is the typical frame, and the passes' own medians, reported too, show the
+    spells.
 
     The learned detectors run with `threads` torch threads (with 1, as by default, their baseband
     runs on a second thread meanwhile); for them also the network alone (batch 1, `inference_mode`).
