@@ -133,18 +133,23 @@ def test_bad_program_files_are_refused_before_anything_runs(tmp_path: Path) -> N
     assert result.exit_code == 2
 
 
-def test_a_protocol_names_a_program_beside_it_and_the_recording_replays_through_it(tmp_path: Path,
-                                                                                    read_mcap) -> None:
-    _export(BrightestSample(), tmp_path / "toy.pt2")
+def _sweep_with(tmp_path: Path, detector: str):
+    """A short sweep on the sim rig whose protocol (in tmp_path) names `detector`, run with seed 0."""
     data = yaml.safe_load((ROOT / "protocols" / "lateral_sweep.yaml").read_text())
     data["sweep"].update(cycles=1, length_mm=4.0)
-    data["tracking"]["detector"] = "toy.pt2"                          # relative to the protocol file
-    protocol_path = tmp_path / "toy_sweep.yaml"
+    data["tracking"]["detector"] = detector
+    protocol_path = tmp_path / "sweep.yaml"
     protocol_path.write_text(yaml.safe_dump(data))
     rig_path = ROOT / "protocols" / "sim_rig.yaml"
     req = RunRequest(protocol_path, load_protocol(protocol_path), rig_path, load_rig(rig_path), None,
                      tmp_path / "run", 0, False)
-    result = execute_run(prepare_run(req))
+    return execute_run(prepare_run(req))
+
+
+def test_a_protocol_names_a_program_beside_it_and_the_recording_replays_through_it(tmp_path: Path,
+                                                                                    read_mcap) -> None:
+    _export(BrightestSample(), tmp_path / "toy.pt2")
+    result = _sweep_with(tmp_path, "toy.pt2")                          # relative to the protocol file
     assert result.cause is None
     rec = read_mcap(result.out_dir / "recording.mcap")
     arrays = [m for _, _, m in rec["/detection/detections"]]
@@ -154,6 +159,7 @@ def test_a_protocol_names_a_program_beside_it_and_the_recording_replays_through_
     report = replay_run(result.out_dir / "recording.mcap", tmp_path / "replay")
     assert report["detector"] == str((tmp_path / "toy.pt2").resolve())
     again = read_mcap(tmp_path / "replay" / "recording.mcap")
+
     def fields(msgs: list) -> list:
         return [[(d.label, d.lateral_m, d.axial_m, d.score, d.amplitude) for d in m.detections] for m in msgs]
 
@@ -162,15 +168,7 @@ def test_a_protocol_names_a_program_beside_it_and_the_recording_replays_through_
 
 def test_a_run_whose_program_breaks_the_contract_mid_run_ends_in_the_safe_state(tmp_path: Path, read_mcap) -> None:
     _export(BadLabel(), tmp_path / "label.pt2")
-    data = yaml.safe_load((ROOT / "protocols" / "lateral_sweep.yaml").read_text())
-    data["sweep"].update(cycles=1, length_mm=4.0)
-    data["tracking"]["detector"] = "label.pt2"
-    protocol_path = tmp_path / "p.yaml"
-    protocol_path.write_text(yaml.safe_dump(data))
-    rig_path = ROOT / "protocols" / "sim_rig.yaml"
-    req = RunRequest(protocol_path, load_protocol(protocol_path), rig_path, load_rig(rig_path), None,
-                     tmp_path / "run", 0, False)
-    result = execute_run(prepare_run(req))
+    result = _sweep_with(tmp_path, "label.pt2")
     assert result.cause is not None and "label must be 0 (source) or 1 (artifact)" in result.cause
     events = [m for _, _, m in read_mcap(result.out_dir / "recording.mcap")["/events"]]
     abort = [e.text for e in events if e.code == "abort"]
