@@ -418,7 +418,9 @@ def replay(
         raise _bad_input(str(exc)) from None
     validity = {k: v for k, v in (("min_score", min_score), ("window_frames", window_frames),
                                   ("max_motion_mm", max_motion_mm)) if v is not None}
-    tag = Path(detector).stem if detector and detector.lower().endswith(".pt2") else detector or "same"
+    from hil.tracking.exported import is_exported
+
+    tag = Path(detector).stem if detector and is_exported(detector) else detector or "same"
     out_dir = out or source.parent.with_name(f"{source.parent.name}-replay-{tag}")
     t0 = time.perf_counter()
     with Progress(TextColumn("[bold]replaying"), BarColumn(), TextColumn("{task.completed}/{task.total} frames"),

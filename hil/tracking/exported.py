@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from drivers.interfaces import ChannelFrame
-from hil.checksums import sha256_file
+from hil.checksums import check_sidecar, sha256_file
 from hil.tracking.amplitude import signal_amplitude
 from hil.tracking.detection import Detection, DetectionLabel
 
@@ -56,12 +56,7 @@ class ExportedDetector:
         if not self.path.is_file():
             raise ValueError(f"{self.path}: exported program not found")
         self.checksum = sha256_file(self.path)
-        sidecar = self.path.with_name(self.path.name + ".sha256")
-        if sidecar.is_file():
-            words = sidecar.read_text().split()
-            expected = words[0].lower() if words else ""
-            if expected != self.checksum:
-                raise ValueError(f"{self.path}: sha256 {self.checksum} does not match {sidecar} ({expected})")
+        check_sidecar(self.path, self.checksum)
         try:
             program = torch.export.load(self.path)
         except Exception as exc:  # torch raises several types for a file that is not a program

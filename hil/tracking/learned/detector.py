@@ -29,6 +29,7 @@ import numpy.typing as npt
 import torch
 
 from drivers.interfaces import ChannelFrame
+from hil.checksums import check_sidecar
 from hil.tracking.amplitude import signal_amplitude
 from hil.tracking.coherent import baseband
 from hil.tracking.detection import Detection, DetectionLabel, Detector
@@ -66,11 +67,7 @@ class LearnedDetector:
             raise ValueError(f"{path}: weights file not found")
         blob = path.read_bytes()
         self.checksum = hashlib.sha256(blob).hexdigest()
-        sidecar = path.with_name(path.name + ".sha256")
-        if sidecar.is_file():
-            expected = sidecar.read_text().split()[0].lower() if sidecar.read_text().split() else ""
-            if expected != self.checksum:
-                raise ValueError(f"{path}: sha256 {self.checksum} does not match {sidecar} ({expected})")
+        check_sidecar(path, self.checksum)
         try:
             payload = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
         except Exception as exc:  # torch raises several types for a bad file
