@@ -75,6 +75,7 @@ class RunContext:
     detector: str
     model_checksum: str
     calibration: dict[str, Any]
+    detector_precision: str = ""      # the learned network's arithmetic (float32 / bfloat16); "" without one
 
 
 @dataclass(frozen=True)
@@ -117,7 +118,8 @@ class Acquisition:
             "name": context.name, "protocol": context.protocol_text, "rig": context.rig_text,
             "mode": context.mode, "seed": "" if context.seed is None else str(context.seed),
             "software_version": context.software_version, "detector": context.detector,
-            "model_checksum": context.model_checksum, "start_time_ns": str(t), "rig_name": self.rig.name,
+            "model_checksum": context.model_checksum, "detector_precision": context.detector_precision,
+            "start_time_ns": str(t), "rig_name": self.rig.name,
         })
         self.recorder.add_metadata("hil.calibration", {k: json.dumps(v) for k, v in context.calibration.items()})
         self.recorder.write("/tf_static", msg.tf_static_probe(t, probe_in_base), t)

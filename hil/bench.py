@@ -101,7 +101,8 @@ def bench_protocol(protocol_path: Path, realtime: bool, cycles: int | None = Non
 def run_benchmarks(n_frames: int, protocol_path: Path, realtime: bool = False, skip_run: bool = False,
                    soak_minutes: float = 0.0, rerun: bool = False, inference: bool = False,
                    console: Console | None = None,
-                   inference_detectors: tuple[str, ...] = ("amplitude_aware", "das")) -> dict[str, Any]:
+                   inference_detectors: tuple[str, ...] = ("amplitude_aware", "das"),
+                   inference_precision: str = "auto") -> dict[str, Any]:
     console = console or Console()
     figures: dict[str, Any] = {}
     figures["render_frames_per_s"] = round(bench_render(n_frames), 1)
@@ -110,7 +111,8 @@ def run_benchmarks(n_frames: int, protocol_path: Path, realtime: bool = False, s
     if inference:
         from hil.tracking.learned.detector import bench_inference
 
-        figures["inference"] = bench_inference(inference_detectors, n_frames=min(n_frames, 200))
+        figures["inference"] = bench_inference(inference_detectors, n_frames=min(n_frames, 200),
+                                               precision=inference_precision)
     if not skip_run:
         figures["protocol_fast"] = bench_protocol(protocol_path, realtime=False)
         if realtime:

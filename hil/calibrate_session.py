@@ -74,7 +74,7 @@ def recording_path_for(out_file: Path) -> Path:
 def prepare_calibration(req: CalibrationRequest, spec: CalibrationSpec | None = None) -> PreparedCalibration:
     protocol, rig = req.protocol, req.rig
     spec = spec or CalibrationSpec()
-    detector = make_detector(protocol.tracking.detector, req.protocol_path.parent)
+    detector = make_detector(protocol.tracking.detector, req.protocol_path.parent, protocol.tracking.precision)
     if req.out_file.suffix.lower() != ".json":
         raise ConfigError(f"{req.out_file}: --out: the calibration file must end in .json")
     recording = recording_path_for(req.out_file)
@@ -102,6 +102,7 @@ def execute_calibration(prep: PreparedCalibration, console: Console | None = Non
         protocol_text=req.protocol_path.read_text(), rig_text=req.rig_path.read_text(), mode=req.rig.kind,
         seed=prep.seed, software_version=__version__, detector=prep.detector.name,
         model_checksum=getattr(prep.detector, "checksum", ""), calibration=nominal_calibration(req.rig).metadata(),
+        detector_precision=getattr(prep.detector, "precision", ""),
     )
     tracker = Tracker(prep.detector, req.protocol.tracking)
     data: dict[str, Any] | None = None

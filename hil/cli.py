@@ -7,7 +7,7 @@ import logging
 import sys
 import time
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import typer
 from rich.console import Console
@@ -117,6 +117,11 @@ def schema(
         sys.stdout.write(text + "\n")
 
 
+Precision = Literal["auto", "float32", "bfloat16"]    # as a protocol's tracking.precision
+PRECISION_HELP = ("the learned networks' arithmetic: auto is bfloat16 where the CPU multiplies it natively "
+                  "(AMX, AVX512-BF16), else float32")
+
+
 @app.command()
 def bench(
     frames: Annotated[int, typer.Option(help="frames for the forward-model and detector figures")] = 2000,
@@ -130,6 +135,7 @@ def bench(
                                             "delay-and-sum on Table I frames (batch 1, one torch thread)")] = False,
     detectors: Annotated[str, typer.Option(help="with --inference: comma-separated detectors to time (registered "
                                            "names or torch.export .pt2 programs)")] = "amplitude_aware,das",
+    precision: Annotated[Precision, typer.Option(help=f"with --inference: {PRECISION_HELP}")] = "auto",
     json_out: Annotated[Path | None, typer.Option("--json", help="write the figures as JSON")] = None,
 ) -> None:
     """Measure the forward model, the detector and a whole simulated protocol run."""
@@ -142,12 +148,12 @@ def bench(
             raise _bad_input("--detectors: name at least one detector")
         try:
             for name in names:          # before minutes of benchmarks, not after them
-                make_detector(name)
+                make_detector(name, precision=precision)
         except ConfigError as exc:
             raise _bad_input(f"--detectors: {exc}") from None
     figures = run_benchmarks(frames, protocol_path, realtime=realtime, skip_run=skip_run,
                              soak_minutes=soak_minutes, rerun=rerun, inference=inference, console=console,
-                             inference_detectors=names)
+                             inference_detectors=names, inference_precision=precision)
     if json_out:
         json_out.write_text(json.dumps(figures, indent=2) + "\n")
 
@@ -291,11 +297,12 @@ def detect(
     out: Annotated[Path, typer.Option(help="DETECTIONS.jsonl to write, one line per frame")],
     detector: Annotated[str, typer.Option(help="detector name (registry), or a torch.export .pt2 program")] = (
         "amplitude_aware"),
+    precision: Annotated[Precision, typer.Option(help=PRECISION_HELP)] = "auto",
 ) -> None:
     """Run a detector and the selection rule on recorded frames."""
     from hil.tracking.learned.commands import detect_command
 
-    detect_command(frames, out, detector, console, _bad_input)
+    detect_command(frames, out, detector, console, _bad_input, precision)
 
 
 @app.command()
@@ -305,12 +312,13 @@ def evaluate(
     seed: Annotated[int, typer.Option(help="seed of the rendered test set")] = 12345,
     detectors: Annotated[str, typer.Option(help="comma-separated detector names (or torch.export .pt2 programs)")] = (
         "amplitude_aware,point_source,point_source_proximal,das,proximal"),
+    precision: Annotated[Precision, typer.Option(help=PRECISION_HELP)] = "auto",
     json_out: Annotated[Path | None, typer.Option("--json", help="write the figures as JSON")] = None,
 ) -> None:
     """Score detectors on a simulated test set: recall, artifact-as-tip rate, errors by aperture and SNR."""
     from hil.tracking.learned.commands import evaluate_command
 
-    evaluate_command(data, frames, seed, detectors, json_out, console, _bad_input)
+    evaluate_command(data, frames, seed, detectors, json_out, console, _bad_input, precision)
 
 
 # -- inspecting runs: hil view / hil report / hil replay (hil/rerun_log.py, hil/report.py, hil/replay.py) --
@@ -405,6 +413,8 @@ def replay(
     min_score: Annotated[float | None, typer.Option(help="validity: score needed in each window frame")] = None,
     window_frames: Annotated[int | None, typer.Option(help="validity: frames in the window")] = None,
     max_motion_mm: Annotated[float | None, typer.Option(help="validity: motion allowed across the window")] = None,
+    precision: Annotated[Precision | None, typer.Option(help=f"{PRECISION_HELP} (default: the one the run "
+                                                        "recorded)")] = None,
 ) -> None:
     """Re-run the tracking on a recording's frames; a new recording and report are written."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -427,7 +437,7 @@ def replay(
                   TimeElapsedColumn(), console=console, transient=True) as bar:
         task = bar.add_task("replay", total=None)
         try:
-            result = replay_run(source, out_dir, detector=detector, validity=validity or None,
+            result = replay_run(source, out_dir, detector=detector, validity=validity or None, precision=precision,
                                 progress=lambda done, total: bar.update(task, completed=done, total=total or None))
         except ConfigError as exc:
             raise _bad_input(str(exc)) from None

@@ -89,6 +89,9 @@ class ValiditySpec(_Model):
 class TrackingSpec(_Model):
     detector: str = Field("amplitude_aware", description="a registered detector name, or a torch.export program "
                           "(.pt2) relative to the protocol file")
+    precision: Literal["auto", "float32", "bfloat16"] = Field(
+        "auto", description="the learned detectors' network arithmetic: auto is bfloat16 where the CPU multiplies "
+        "it natively (AMX, AVX512-BF16), else float32; the run records which it used")
     selection: SelectionSpec = SelectionSpec()
     validity: ValiditySpec = ValiditySpec()
 

@@ -149,11 +149,13 @@ def _to_dict(obj: Any) -> Any:
 
 def replay_run(source: Path, out_dir: Path, detector: str | None = None,
                validity: dict[str, Any] | None = None,
-               progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+               progress: Callable[[int, int], None] | None = None, precision: str | None = None) -> dict[str, Any]:
     """Re-track a recording into OUT/recording.mcap (+ report.json, recording.rrd); the report.
 
     `detector` names a registered detector (default: the recorded one); `validity` overrides
-    fields of `tracking.validity` (window_frames, min_score, max_motion_mm).
+    fields of `tracking.validity` (window_frames, min_score, max_motion_mm). `precision`: the
+    learned network's arithmetic; by default the one the run recorded (the recorded detector on
+    another machine then computes as the run did), else the protocol's.
     """
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
@@ -185,7 +187,11 @@ def replay_run(source: Path, out_dir: Path, detector: str | None = None,
             raise ConfigError(f"validity: unknown field(s) {', '.join(sorted(unknown))}")
         tracking = tracking.model_copy(update={"validity": tracking.validity.model_validate(
             {**tracking.validity.model_dump(), **validity})})
-    det = make_detector(tracking.detector)
+    recorded_precision = metadata.get("hil.run", {}).get("detector_precision", "")
+    if precision is None:
+        precision = recorded_precision if detector is None and recorded_precision else tracking.precision
+    tracking = tracking.model_copy(update={"precision": precision})
+    det = make_detector(tracking.detector, precision=precision)
     out_dir = Path(out_dir)
     mcap_path = out_dir / "recording.mcap"
     if mcap_path.exists():
@@ -195,7 +201,8 @@ def replay_run(source: Path, out_dir: Path, detector: str | None = None,
     recorder = Recorder(mcap_path)
     try:
         run_meta = dict(metadata.get("hil.run", {}))
-        run_meta.update(detector=det.name, model_checksum=str(getattr(det, "checksum", "")))
+        run_meta.update(detector=det.name, model_checksum=str(getattr(det, "checksum", "")),
+                        detector_precision=str(getattr(det, "precision", "")))
         recorder.add_metadata("hil.run", run_meta)
         for name, data in metadata.items():
             if name != "hil.run":

@@ -67,7 +67,7 @@ def prepare_run(req: RunRequest) -> PreparedRun:
     if cal_path is None and protocol.calibration:
         cal_path = (req.protocol_path.parent / protocol.calibration).resolve()
     calibration = load_calibration(cal_path, rig, protocol) if cal_path else nominal_calibration(rig)
-    detector = make_detector(protocol.tracking.detector, req.protocol_path.parent)
+    detector = make_detector(protocol.tracking.detector, req.protocol_path.parent, protocol.tracking.precision)
     try:
         preflight(protocol, rig, plan_sweep(protocol, rig, calibration.probe_in_base))
     except PreflightError as exc:
@@ -96,6 +96,7 @@ def execute_run(prep: PreparedRun, console: Console | None = None,
         protocol_text=req.protocol_path.read_text(), rig_text=req.rig_path.read_text(), mode=req.rig.kind,
         seed=prep.seed, software_version=__version__, detector=prep.detector.name,
         model_checksum=getattr(prep.detector, "checksum", ""), calibration=prep.calibration.metadata(),
+        detector_precision=getattr(prep.detector, "precision", ""),
     )
     tracker = Tracker(prep.detector, req.protocol.tracking)
     with progress_bar(console, "sweeping") as bar:

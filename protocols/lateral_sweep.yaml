@@ -20,6 +20,7 @@ approach:
   accel_mm_s2: 500
 tracking:
   detector: amplitude_aware       # the study's learned detector; `das` in lateral_sweep_das.yaml
+  precision: auto                 # the network's arithmetic: bfloat16 where the CPU has it natively, else float32
   selection: {score_weight: 0.4, amplitude_weight: 0.6}
   validity: {window_frames: 5, min_score: 0.7, max_motion_mm: 10}
 watchdog:

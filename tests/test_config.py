@@ -46,6 +46,17 @@ def test_wrong_type_and_out_of_range(tmp_path):
         load_protocol(path)
 
 
+def test_the_detector_precision_is_one_of_three(tmp_path):
+    assert load_protocol(PROTOCOL).tracking.precision == "auto"
+    path = _write(tmp_path, PROTOCOL.read_text().replace("precision: auto", "precision: float16"))
+    with pytest.raises(ConfigError) as e:
+        load_protocol(path)
+    msg = str(e.value)
+    assert str(path) in msg and "tracking.precision" in msg and all(p in msg for p in ("auto", "float32", "bfloat16"))
+    path = _write(tmp_path, PROTOCOL.read_text().replace("precision: auto", "precision: float32"))
+    assert load_protocol(path).tracking.precision == "float32"
+
+
 def test_missing_file_and_malformed_yaml(tmp_path):
     with pytest.raises(ConfigError, match="file not found"):
         load_protocol(tmp_path / "nope.yaml")

@@ -45,7 +45,9 @@ from hil.tracking.learned.model import (
     encode_targets,
     evidence_at,
     fold_batch_norms,
+    native_bfloat16,
     prepare_samples,
+    resolve_precision,
     temporal_as_2d,
 )
 from hil.tracking.learned.train import TrainConfig, train
@@ -208,6 +210,28 @@ def test_detections_on_fixed_frames_are_stable_and_on_the_tip() -> None:
         assert abs(tip.lateral_m - x) < 0.3e-3 and abs(tip.axial_m - z) < 0.3e-3
 
 
+def test_the_network_in_bfloat16_finds_what_it_finds_in_float32() -> None:
+    exact = LearnedDetector(SHIPPED, precision="float32")
+    fast = LearnedDetector(SHIPPED, precision="bfloat16")
+    assert (exact.precision, fast.precision) == ("float32", "bfloat16")
+    assert resolve_precision("auto") == ("bfloat16" if native_bfloat16() else "float32")
+    frames, _ = _fixed_frames()
+    for frame in frames:
+        a, b = exact.raw(frame), fast.raw(frame)
+        assert b.dtype == torch.float32 and not torch.equal(a, b)    # it does compute in bfloat16
+        # the logits: 0.21 at most over 50 Table I frames
+        assert float((a[:2] - b[:2]).abs().max()) < 0.5
+        da, db = exact.detect(frame), fast.detect(frame)
+        assert [d.label for d in da] == [d.label for d in db]
+        for u, v in zip(da, db, strict=True):
+            assert abs(u.lateral_m - v.lateral_m) < 0.05e-3 and abs(u.axial_m - v.axial_m) < 0.05e-3
+            assert abs(u.score - v.score) < 0.05
+    with pytest.raises(ValueError, match="float32 or bfloat16"):
+        InferencePlan(exact.model, torch.float16)
+    with pytest.raises(ValueError, match="auto, float32, bfloat16"):
+        LearnedDetector(SHIPPED, precision="float16")
+
+
 def test_proximal_rule_reports_the_shallowest_waveform() -> None:
     class Fixed:
         name = "fixed"
@@ -271,6 +295,9 @@ def test_hil_detect_rejects_bad_files(tmp_path: Path) -> None:
     result = runner.invoke(app, ["detect", str(tmp_path / "chans.npz"), "--out", str(tmp_path / "o.jsonl"),
                                  "--detector", "nope"])
     assert result.exit_code == 2 and "unknown detector" in result.output
+    result = runner.invoke(app, ["detect", str(tmp_path / "chans.npz"), "--out", str(tmp_path / "o.jsonl"),
+                                 "--precision", "float16"])
+    assert result.exit_code == 2 and "bfloat16" in result.output and not (tmp_path / "o.jsonl").exists()
 
 
 def test_dataset_train_evaluate_commands(tmp_path: Path) -> None:

@@ -157,6 +157,25 @@ def test_replay_with_the_same_detector_reproduces_the_tracking(run, read_mcap, t
     assert (tmp_path / "replay" / "report.json").is_file() and (tmp_path / "replay" / "recording.rrd").is_file()
 
 
+def test_replay_computes_in_the_precision_the_run_recorded(run, read_mcap, tmp_path, monkeypatch):
+    from hil.replay import read_metadata, replay_run
+    from hil.tracking.learned import model
+
+    source = run.out_dir / "recording.mcap"
+    recorded = read_metadata(source)["hil.run"]["detector_precision"]
+    assert recorded == model.resolve_precision("auto")
+    other = "float32" if recorded == "bfloat16" else "bfloat16"
+    monkeypatch.setattr(model, "native_bfloat16", lambda: other == "bfloat16")   # a machine that would choose `other`
+    replay_run(source, tmp_path / "same")
+    assert read_metadata(tmp_path / "same" / "recording.mcap")["hil.run"]["detector_precision"] == recorded
+    original, same = read_mcap(source, deserialize=False), read_mcap(tmp_path / "same" / "recording.mcap",
+                                                                      deserialize=False)
+    for topic in ("/tracking/tip", "/detection/detections"):
+        assert [raw for _, raw, _ in same[topic]] == [raw for _, raw, _ in original[topic]], topic
+    replay_run(source, tmp_path / "other", precision=other)
+    assert read_metadata(tmp_path / "other" / "recording.mcap")["hil.run"]["detector_precision"] == other
+
+
 def test_replay_with_other_thresholds_changes_the_validity(run, tmp_path):
     result = CliRunner().invoke(app, ["replay", str(run.out_dir), "--out", str(tmp_path / "strict"),
                                       "--min-score", "1.0"])

@@ -9,25 +9,25 @@ from hil.config import ConfigError
 from hil.tracking.detection import Detector
 
 
-def _das() -> Detector:
+def _das(precision: str = "auto") -> Detector:
     from hil.tracking.das import DelayAndSumDetector
 
     return DelayAndSumDetector()
 
 
-def _learned(variant: str) -> Callable[[], Detector]:
-    def make() -> Detector:
+def _learned(variant: str) -> Callable[[str], Detector]:
+    def make(precision: str = "auto") -> Detector:
         from hil.tracking.learned.detector import LearnedDetector, default_weights
 
         try:
-            return LearnedDetector(default_weights(variant))
+            return LearnedDetector(default_weights(variant), precision=precision)
         except ValueError as exc:
             raise ConfigError(f"tracking.detector: {variant}: {exc}") from None
 
     return make
 
 
-def _proximal() -> Detector:
+def _proximal(precision: str = "auto") -> Detector:
     """The earlier "most proximal waveform" rule on delay-and-sum peaks."""
     from hil.tracking.das import DelayAndSumDetector
     from hil.tracking.learned.detector import ProximalRule
@@ -35,14 +35,15 @@ def _proximal() -> Detector:
     return ProximalRule(DelayAndSumDetector(), "proximal")
 
 
-def _point_source_proximal() -> Detector:
+def _point_source_proximal(precision: str = "auto") -> Detector:
     """The study's comparison model: the point-source network with the most-proximal rule."""
     from hil.tracking.learned.detector import ProximalRule
 
-    return ProximalRule(_learned("point_source")(), "point_source_proximal")
+    return ProximalRule(_learned("point_source")(precision), "point_source_proximal")
 
 
-DETECTORS: dict[str, Callable[[], Detector]] = {
+# each factory takes the learned networks' precision (`TrackingSpec.precision`); the others ignore it
+DETECTORS: dict[str, Callable[[str], Detector]] = {
     "das": _das,
     "amplitude_aware": _learned("amplitude_aware"),
     "point_source": _learned("point_source"),
@@ -51,8 +52,12 @@ DETECTORS: dict[str, Callable[[], Detector]] = {
 }
 
 
-def make_detector(name: str, base_dir: Path | None = None) -> Detector:
-    """The registered detector `name`, or the exported program at path `name` (relative to `base_dir`)."""
+def make_detector(name: str, base_dir: Path | None = None, precision: str = "auto") -> Detector:
+    """The registered detector `name`, or the exported program at path `name` (relative to `base_dir`).
+
+    `precision`: the learned networks' arithmetic (`auto`, `float32`, `bfloat16`); an exported
+    program runs as it was exported, delay-and-sum has no network.
+    """
     from hil.tracking.exported import EXPORTED_SUFFIX, ExportedDetector, is_exported
 
     if is_exported(name):
@@ -65,4 +70,4 @@ def make_detector(name: str, base_dir: Path | None = None) -> Detector:
     if factory is None:
         raise ConfigError(f"tracking.detector: unknown detector {name!r} (allowed: {', '.join(DETECTORS)}, "
                           f"or a torch.export program, a {EXPORTED_SUFFIX} file)")
-    return factory()
+    return factory(precision)

@@ -89,23 +89,24 @@ def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: i
                           f"sha256 now {head['sha256']}")
 
 
-def detect_command(frames: Path, out: Path, detector: str, console: Console, bad_input: BadInput) -> None:
+def detect_command(frames: Path, out: Path, detector: str, console: Console, bad_input: BadInput,
+                   precision: str = "auto") -> None:
     from hil.tracking.learned.frames_io import detect_file
 
     try:
-        n = detect_file(frames, out, detector)
+        n = detect_file(frames, out, detector, precision)
     except ValueError as exc:
         raise bad_input(str(exc)) from None
     console.print(f"{n} frames -> {out}")
 
 
 def evaluate_command(data: Path | None, frames: int, seed: int, detectors: str, json_out: Path | None,
-                     console: Console, bad_input: BadInput) -> None:
+                     console: Console, bad_input: BadInput, precision: str = "auto") -> None:
     from hil.tracking.learned.evaluate import evaluate, print_table
 
     names = [d.strip() for d in detectors.split(",") if d.strip()]
     try:
-        figures = evaluate(names, data=data, n_frames=frames, seed=seed, console=console)
+        figures = evaluate(names, data=data, n_frames=frames, seed=seed, console=console, precision=precision)
     except ValueError as exc:
         raise bad_input(str(exc)) from None
     print_table(figures, console)

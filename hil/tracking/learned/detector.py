@@ -34,6 +34,7 @@ from hil.tracking.amplitude import signal_amplitude
 from hil.tracking.coherent import baseband
 from hil.tracking.detection import Detection, DetectionLabel, Detector
 from hil.tracking.learned.model import (
+    DTYPES,
     InferencePlan,
     ModelConfig,
     PANet,
@@ -41,6 +42,7 @@ from hil.tracking.learned.model import (
     decode,
     fold_batch_norms,
     prepare_samples,
+    resolve_precision,
     temporal_as_2d,
 )
 from hil.tracking.learned.waveforms import WaveformHead, locate_waveforms, placement_band, waveform_features
@@ -61,8 +63,9 @@ class LearnedDetector:
 
     def __init__(self, weights_path: Path | str, threads: int | None = None, threshold: float = 0.2,
                  max_detections: int = 6, name: str | None = None, use_head: bool = True,
-                 min_probability: float = 0.1, max_peaks: int = 10) -> None:
+                 min_probability: float = 0.1, max_peaks: int = 10, precision: str = "auto") -> None:
         path = Path(weights_path)
+        self.precision = resolve_precision(precision)   # before the file is read: a bad name costs nothing
         if not path.is_file():
             raise ValueError(f"{path}: weights file not found")
         blob = path.read_bytes()
@@ -92,7 +95,8 @@ class LearnedDetector:
         fold_batch_norms(model)           # inference only: about 15 % of the network's time
         temporal_as_2d(model)             # inference only: 2-14 % more
         self.model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-        self.forward = InferencePlan(self.model)   # inference only: 9-13 % off the network, the same outputs
+        # inference only: 9-13 % off the network, the same outputs; in bfloat16 (`precision`) about 20 % off detect
+        self.forward = InferencePlan(self.model, DTYPES[self.precision])
         self._lock = threading.Lock()
         # the baseband's thread (with a head only; the executor starts it on the first submit)
         self._side = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="hil-baseband")
@@ -153,6 +157,9 @@ class ProximalRule:
         self.inner = inner
         self.name = name
         self.min_score = min_score
+        # what a recording says of the detector: the inner one's weights and arithmetic
+        self.checksum: str = getattr(inner, "checksum", "")
+        self.precision: str = getattr(inner, "precision", "")
 
     def detect(self, frame: ChannelFrame) -> list[Detection]:
         found = [d for d in self.inner.detect(frame) if d.score >= self.min_score]
@@ -165,7 +172,7 @@ class ProximalRule:
 
 def bench_inference(detector_names: tuple[str, ...] = ("amplitude_aware", "das"), n_frames: int = 200,
                     seed: int = 0, threads: int = 1, rounds: int = 5,
-                    budget_s: float = 10.0) -> dict[str, dict[str, Any]]:
+                    budget_s: float = 10.0, precision: str = "auto") -> dict[str, dict[str, Any]]:
     """ms per frame (median, p95) of each detector's `detect` on Table I frames (64 x 1024), same run.
 
     Each detector passes over the frames up to `rounds` times, and stops early once it has used
@@ -190,7 +197,7 @@ def bench_inference(detector_names: tuple[str, ...] = ("amplitude_aware", "das")
               for i, s in enumerate(scenes)]
     figures: dict[str, dict[str, Any]] = {}
     for name in detector_names:
-        det = make_detector(name)
+        det = make_detector(name, precision=precision)
         torch.set_num_threads(threads)          # after the detector's own default
         for f in frames[:10]:
             det.detect(f)
@@ -208,7 +215,8 @@ def bench_inference(detector_names: tuple[str, ...] = ("amplitude_aware", "das")
         times.sort()
         row: dict[str, Any] = {"median_ms": round(1e3 * statistics.median(times), 3),
                                "p95_ms": round(1e3 * times[int(0.95 * (len(times) - 1))], 3),
-                               "frames": len(times), "pass_median_ms": [round(v, 3) for v in passes]}
+                               "frames": len(times), "pass_median_ms": [round(v, 3) for v in passes],
+                               "precision": getattr(det, "precision", "")}
         if isinstance(det, LearnedDetector):
             net = []
             x = torch.from_numpy(data[0].astype(np.float32))[None, None]

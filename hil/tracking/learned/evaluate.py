@@ -50,13 +50,14 @@ def _test_shards(data: Path | None, n_frames: int, seed: int) -> list[Shard]:
 
 
 def evaluate(names: list[str], data: Path | None = None, n_frames: int = 1000, seed: int = 12345,
-             match_mm: float = 2.0, error_mm: float = 5.0, console: Console | None = None) -> dict[str, Any]:
+             match_mm: float = 2.0, error_mm: float = 5.0, console: Console | None = None,
+             precision: str = "auto") -> dict[str, Any]:
     if not names:
         raise ValueError("--detectors: no detector named")
     detectors = []
     for name in names:
         try:
-            detectors.append(make_detector(name))
+            detectors.append(make_detector(name, precision=precision))
         except ConfigError as exc:
             raise ValueError(f"--detectors: {exc}") from None
     shards = _test_shards(data, n_frames, seed)
@@ -134,7 +135,8 @@ def evaluate(names: list[str], data: Path | None = None, n_frames: int = 1000, s
                              for k, v in sorted(tip_errs.items())},
             "detect_ms_median": round(1e3 * float(np.median(times)), 3),
             "wall_s": round(time.perf_counter() - t_start, 1),
-            "checksum": getattr(det, "checksum", getattr(getattr(det, "inner", None), "checksum", "")),
+            "checksum": getattr(det, "checksum", ""),
+            "precision": getattr(det, "precision", ""),
         }
         if console is not None:
             console.print(f"evaluated {name} in {figures['detectors'][name]['wall_s']} s")

@@ -124,14 +124,16 @@ def detections_json(frame_index: int, found: list[Detection], spec: SelectionSpe
     return {"frame": frame_index, "detections": [_det_json(d) for d in found], "tip": tip_json}
 
 
-def detect_file(frames_path: Path, out: Path, detector_name: str) -> int:
-    """Run `detector_name` on every frame of `frames_path`, write JSON lines to `out`; frame count."""
+def detect_file(frames_path: Path, out: Path, detector_name: str, precision: str = "auto") -> int:
+    """Run `detector_name` on every frame of `frames_path`, write JSON lines to `out`; frame count.
+
+    `precision`: the learned network's arithmetic (`registry.make_detector`)."""
     from hil.tracking.learned.detector import LearnedDetector
     from hil.tracking.registry import make_detector
 
     ff = load_frames_file(frames_path)
     try:
-        detector = make_detector(detector_name)
+        detector = make_detector(detector_name, precision=precision)
     except ConfigError as exc:
         raise ValueError(f"--detector: {exc}") from None
     inner = getattr(detector, "inner", detector)

@@ -43,6 +43,7 @@ import torch.nn.functional as F
 from torch import nn
 
 __all__ = [
+    "PRECISIONS",
     "InferencePlan",
     "ModelConfig",
     "PANet",
@@ -52,7 +53,9 @@ __all__ = [
     "evidence_at",
     "first_arrival_s",
     "fold_batch_norms",
+    "native_bfloat16",
     "prepare_samples",
+    "resolve_precision",
     "temporal_as_2d",
 ]
 
@@ -169,6 +172,34 @@ class PANet(nn.Module):
         return out.reshape(b, 4, self.cfg.n_lateral, r).transpose(2, 3)
 
 
+PRECISIONS = ("auto", "float32", "bfloat16")   # what a protocol's `tracking.precision` may say
+DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+
+
+def native_bfloat16() -> bool:
+    """Whether this CPU multiplies bfloat16 in hardware (AMX tiles or AVX512-BF16).
+
+    Why ask: there oneDNN runs this network in bfloat16 in about 0.6 of its float32 time; on a CPU
+    without them bfloat16 is emulated and slower than float32. Asked through torch's CPU-feature
+    probes, which are private: where they are missing the answer is no (float32).
+    """
+    cpu = torch.cpu
+    try:
+        return bool(torch.backends.mkldnn.is_available()  # type: ignore[no-untyped-call]
+                    and (cpu._is_amx_tile_supported() or cpu._is_avx512_bf16_supported()))
+    except AttributeError:
+        return False
+
+
+def resolve_precision(precision: str) -> str:
+    """`auto` -> `bfloat16` where the CPU multiplies it natively, else `float32`; the others as they are."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision {precision!r} is not one of {', '.join(PRECISIONS)}")
+    if precision == "auto":
+        return "bfloat16" if native_bfloat16() else "float32"
+    return precision
+
+
 def _upsample(z: torch.Tensor, n: int) -> torch.Tensor:
     """Linear upsampling along the last axis of (B, C, rows) or (B, C, 1, rows)."""
     if z.dim() == 4:
@@ -223,14 +254,20 @@ class InferencePlan:
     Why: the same kernels on the same weights, without the modules' dispatch around each of the
     ~40 layers a frame (hooks, `Sequential` iteration, attribute lookups). 5 interleaved rounds of
     100 Table I frames here: 3.99 ms against 4.39 ms for the modules (the host in its slow state);
-    bit-identical outputs. Inference only: the plan holds the model's weights, not copies, and
-    knows nothing of training.
+    bit-identical outputs. Inference only: the plan knows nothing of training.
+
+    `dtype`: float32 runs on the model's own weights, bit for bit as the modules do; bfloat16
+    runs on bfloat16 copies of them (the frame is scaled in float32 first, the output is float32),
+    which CPUs with AMX or AVX512-BF16 multiply natively (see `resolve_precision`).
     """
 
-    def __init__(self, model: PANet) -> None:
+    def __init__(self, model: PANet, dtype: torch.dtype = torch.float32) -> None:
         if not model.temporal_2d:
             raise ValueError("InferencePlan needs the inference graph: fold_batch_norms, then temporal_as_2d")
+        if dtype not in (torch.float32, torch.bfloat16):
+            raise ValueError(f"InferencePlan runs in float32 or bfloat16, not {dtype}")
         self.cfg = model.cfg
+        self.dtype = dtype
 
         def steps(seq: nn.Module) -> list[_ConvStep]:
             layers = [layer for layer in (seq if isinstance(seq, nn.Sequential) else [seq])
@@ -239,8 +276,8 @@ class InferencePlan:
             for k, layer in enumerate(layers):
                 if isinstance(layer, nn.Conv2d):
                     relu = k + 1 < len(layers) and isinstance(layers[k + 1], nn.ReLU)
-                    bias = layer.bias.detach() if layer.bias is not None else None
-                    out.append((layer.weight.detach(), bias, tuple(layer.stride), tuple(layer.padding),  # type: ignore[arg-type]
+                    bias = layer.bias.detach().to(dtype) if layer.bias is not None else None
+                    out.append((layer.weight.detach().to(dtype), bias, tuple(layer.stride), tuple(layer.padding),  # type: ignore[arg-type]
                                 relu))
                 elif not isinstance(layer, nn.ReLU):
                     raise ValueError(f"InferencePlan cannot run {type(layer).__name__}")
@@ -263,7 +300,8 @@ class InferencePlan:
         """(B, 1, S, C) counts -> (B, 4, rows, lateral), as `PANet.forward`."""
         run = self._run
         scale = x.abs().amax(dim=(2, 3), keepdim=True).clamp_min(1e-12)
-        y = run(self.stem, x / scale).contiguous(memory_format=torch.channels_last)
+        y = (x / scale).to(self.dtype)
+        y = run(self.stem, y).contiguous(memory_format=torch.channels_last)
         y = run(self.lateral, y)
         b, c, r, w = y.shape
         y = y.permute(0, 2, 3, 1).reshape(b, r, w * c).transpose(1, 2)[:, :, None, :]   # as PANet.forward's 2-D path
@@ -274,7 +312,7 @@ class InferencePlan:
         z = run(self.bottom, skips[-1])
         for skip in reversed(skips[:-1]):
             z = skip + _upsample(z, skip.shape[-1])
-        out = run(self.head, run(self.merge, z))
+        out = run(self.head, run(self.merge, z)).to(torch.float32)
         return out.reshape(b, 4, self.cfg.n_lateral, r).transpose(2, 3)
 
 

@@ -448,7 +448,9 @@ def fit_head(weights: Path, n_frames: int = 8000, seed: int = 777, match_mm: flo
         return hard_pair([(cls, x, z, amp) for cls, x, z, amp, _ in scene_labels(scene)])
 
     sidecar = weights.with_name(weights.name + ".sha256")
-    det = LearnedDetector(weights, use_head=False)          # checks the file against its .sha256
+    # checks the file against its .sha256; float32 whatever the CPU: the shipped heads were fitted
+    # on float32 evidence, and a refit reproduces them on any machine
+    det = LearnedDetector(weights, use_head=False, precision="float32")
     shards = [render_shard(ProbeGeometry(), det.config.variant, seed, 0, n_frames)]
     if hard_frames > 0:
         shards.append(render_shard(ProbeGeometry(), det.config.variant, seed, 1, hard_frames, keep=in_stratum))
