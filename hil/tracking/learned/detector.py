@@ -10,6 +10,11 @@ while a second thread computes the frame's baseband for the placement: on this 2
 was faster and steadier than the network on two threads (8 interleaved rounds of 200 frames:
 median 4.51 ms against 5.2 ms, and 7 of 8 rounds within 4.44-4.62 ms). oneDNN's threads wait on
 each other whenever the host takes one of the cores away.
+
+The network computes in bfloat16 where the CPU multiplies it natively (`precision="auto"`; AMX on
+this machine): detect took 3.73 ms against 4.69 ms in float32 (8 alternating rounds of 200 Table
+I frames), the labels were the same on all 200 frames, the positions within 0.2 / 0.5 mm
+(median 0.04 / 0.09 um, the beamformer places them either way) and the logits within 0.21.
 """
 
 from __future__ import annotations
