@@ -7,13 +7,22 @@ import logging
 import sys
 import time
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
-from hil.config import ConfigError, Protocol, Rig, json_schemas, load_protocol, load_rig
+from hil.config import (
+    PRECISION_HELP,
+    ConfigError,
+    Precision,
+    Protocol,
+    Rig,
+    json_schemas,
+    load_protocol,
+    load_rig,
+)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
 console = Console()
@@ -115,11 +124,6 @@ def schema(
         out.write_text(text + "\n")
     else:
         sys.stdout.write(text + "\n")
-
-
-Precision = Literal["auto", "float32", "bfloat16"]    # as a protocol's tracking.precision
-PRECISION_HELP = ("the learned networks' arithmetic: auto is bfloat16 where the CPU multiplies it natively "
-                  "(AMX, AVX512-BF16), else float32")
 
 
 @app.command()

@@ -86,12 +86,16 @@ class ValiditySpec(_Model):
     max_motion_mm: float = Field(10.0, gt=0)
 
 
+# the learned networks' arithmetic: one list for the protocol, the CLI options and the detector
+Precision = Literal["auto", "float32", "bfloat16"]
+PRECISION_HELP = ("the learned networks' arithmetic: auto is bfloat16 where the CPU multiplies it natively "
+                  "(AMX, AVX512-BF16), else float32")
+
+
 class TrackingSpec(_Model):
     detector: str = Field("amplitude_aware", description="a registered detector name, or a torch.export program "
                           "(.pt2) relative to the protocol file")
-    precision: Literal["auto", "float32", "bfloat16"] = Field(
-        "auto", description="the learned detectors' network arithmetic: auto is bfloat16 where the CPU multiplies "
-        "it natively (AMX, AVX512-BF16), else float32; the run records which it used")
+    precision: Precision = Field("auto", description=f"{PRECISION_HELP}; the run records which it used")
     selection: SelectionSpec = SelectionSpec()
     validity: ValiditySpec = ValiditySpec()
 

@@ -35,12 +35,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
+from typing import get_args
 
 import numpy as np
 import numpy.typing as npt
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from hil.config import Precision
 
 __all__ = [
     "PRECISIONS",
@@ -172,7 +175,7 @@ class PANet(nn.Module):
         return out.reshape(b, 4, self.cfg.n_lateral, r).transpose(2, 3)
 
 
-PRECISIONS = ("auto", "float32", "bfloat16")   # what a protocol's `tracking.precision` may say
+PRECISIONS: tuple[str, ...] = get_args(Precision)   # what a protocol's `tracking.precision` may say
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 
