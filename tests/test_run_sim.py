@@ -109,3 +109,18 @@ def test_realtime_gives_the_same_data_as_fast(tmp_path, read_mcap):
     assert real.wall_s > 1.5  # it really was paced (about 2 s of experiment time)
     for topic in fast:
         assert [raw for _, raw, _ in fast[topic]] == [raw for _, raw, _ in paced[topic]], topic
+
+
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_the_protocols_precision_reaches_the_detector(tmp_path, precision):
+    path = short_protocol(tmp_path)
+    data = yaml.safe_load(path.read_text())
+    data["tracking"]["precision"] = precision
+    path.write_text(yaml.safe_dump(data))
+    for detector in ("amplitude_aware", "point_source_proximal"):
+        data["tracking"]["detector"] = detector
+        path.write_text(yaml.safe_dump(data))
+        req = RunRequest(path, load_protocol(path), SIM_RIG, load_rig(SIM_RIG), None, tmp_path / "out", 0, False)
+        det = prepare_run(req).detector
+        assert getattr(det, "precision", None) == precision, detector
+        assert len(getattr(det, "checksum", "")) == 64, detector      # the recording's model_checksum
