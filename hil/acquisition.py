@@ -308,12 +308,15 @@ class Acquisition:
         if wall_now is not None:  # pulse to tracked tip, on the wall clock (not meaningful in fast sim)
             self.stats.latency_ms.append((wall_now - t) / 1e6)
         tip = result.tip
+        if result.warning:            # the frame is recorded, not tracked; the run goes on
+            self.event("warning", "frame_not_tracked", result.warning)
         log_ns = self.clock.now_ns()
         w = self.recorder.write
         w("/laser/pulse", msg.laser_pulse(pulse), received_ns)
         w("/scanner/channel_data", msg.channel_image(frame, t), received_ns)
         w("/scanner/frame_info", msg.frame_info(frame, t), received_ns)
-        w("/detection/detections", msg.detections(t, frame.frame_counter, tip.detector, result.detections), log_ns)
+        w("/detection/detections", msg.detections(t, frame.frame_counter, tip.detector, result.detections,
+                                                     result.chosen), log_ns)
         w("/tracking/tip", msg.tip_estimate(t, tip), log_ns)
         truth = self.devices.truth_in_probe(t) if self.devices.truth_in_probe is not None else None
         if truth is not None:

@@ -107,6 +107,11 @@ def _print_summary(report: dict[str, Any], out_dir: Path, cause: str | None, wal
     for axis in ("lateral", "axial"):
         if f"truth_mae_{axis}_mm" in report:
             rows.append((f"truth MAE {axis}", f"{report[f'truth_mae_{axis}_mm']:.3f} mm"))
+    speed = report.get("sound_speed") or {}
+    if speed.get("estimated_m_s") is not None:
+        spread = f" ± {speed['sd_m_s']:.1f}" if speed.get("sd_m_s") is not None else ""
+        rows.append(("sound speed", f"{speed['estimated_m_s']:.1f}{spread} m/s over {speed['frames']} frames "
+                     f"(the scanner assumes {speed['assumed_m_s']:.0f})"))
     rows.append(("wall time", f"{wall_s:.1f} s"))
     rows.append(("outcome", f"[red]aborted: {cause}[/]" if cause else "[green]complete[/]"))
     for k, v in rows:
@@ -255,6 +260,10 @@ def doctor(
     raise typer.Exit(EXIT_OK if all(c.ready for c in checks) else EXIT_FAILED)
 
 
+ASSUMED_SPEED_HELP = ("the sound speed the frames' headers carry, m/s (what a Vantage sequence assumes); "
+                     "the medium's own speed goes into the labels only")
+
+
 @app.command()
 def dataset(
     out: Annotated[Path, typer.Option(help="dataset folder to write (manifest.json + .npz shards)")],
@@ -263,11 +272,12 @@ def dataset(
     variant: Annotated[str, typer.Option(help="amplitude_aware (Table I) or point_source (0.1 mm)")] = (
         "amplitude_aware"),
     shard_frames: Annotated[int, typer.Option(help="frames per shard")] = 2000,
+    assumed_sound_speed: Annotated[float, typer.Option(help=ASSUMED_SPEED_HELP)] = 1540.0,
 ) -> None:
     """Render a simulated training or test set for the learned detector."""
     from hil.tracking.learned.commands import dataset_command
 
-    dataset_command(out, frames, seed, variant, shard_frames, console, _bad_input)
+    dataset_command(out, frames, seed, variant, shard_frames, console, _bad_input, assumed_sound_speed)
 
 
 @app.command()
@@ -318,11 +328,12 @@ def evaluate(
         "amplitude_aware,point_source,point_source_proximal,das,proximal"),
     precision: Annotated[Precision, typer.Option(help=PRECISION_HELP)] = "auto",
     json_out: Annotated[Path | None, typer.Option("--json", help="write the figures as JSON")] = None,
+    assumed_sound_speed: Annotated[float, typer.Option(help=ASSUMED_SPEED_HELP + " (rendered set only)")] = 1540.0,
 ) -> None:
     """Score detectors on a simulated test set: recall, artifact-as-tip rate, errors by aperture and SNR."""
     from hil.tracking.learned.commands import evaluate_command
 
-    evaluate_command(data, frames, seed, detectors, json_out, console, _bad_input, precision)
+    evaluate_command(data, frames, seed, detectors, json_out, console, _bad_input, precision, assumed_sound_speed)
 
 
 # -- inspecting runs: hil view / hil report / hil replay (hil/rerun_log.py, hil/report.py, hil/replay.py) --

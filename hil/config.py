@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from drivers.geometry import RigidTransform
 
@@ -92,10 +92,28 @@ PRECISION_HELP = ("the learned networks' arithmetic: auto is bfloat16 where the 
                   "(AMX, AVX512-BF16), else float32")
 
 
+SOUND_SPEED_HELP = ("the speed the tips are placed with: estimate (the run's pooled estimate from the "
+                    "detections' own arrival times), assumed (the scanner's header speed), or a number in "
+                    "m/s, 1300-1800")
+SOUND_SPEED_RANGE_M_S = (1300.0, 1800.0)
+SoundSpeedChoice = Literal["estimate", "assumed"] | float
+
+
 class TrackingSpec(_Model):
     detector: str = Field("amplitude_aware", description="a registered detector name, or a torch.export program "
                           "(.pt2) relative to the protocol file")
     precision: Precision = Field("auto", description=f"{PRECISION_HELP}; the run records which it used")
+    sound_speed: SoundSpeedChoice = Field("estimate", description=SOUND_SPEED_HELP)
+
+    @field_validator("sound_speed", mode="before")
+    @classmethod
+    def _speed_choice(cls, v: object) -> object:
+        if v in ("estimate", "assumed"):
+            return v
+        lo, hi = SOUND_SPEED_RANGE_M_S
+        if isinstance(v, int | float) and not isinstance(v, bool) and lo <= float(v) <= hi:
+            return float(v)
+        raise ValueError(f"must be 'estimate', 'assumed' or a number of m/s in {lo:.0f}-{hi:.0f}, not {v!r}")
     selection: SelectionSpec = SelectionSpec()
     validity: ValiditySpec = ValiditySpec()
 

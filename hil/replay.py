@@ -235,7 +235,8 @@ def replay_run(source: Path, out_dir: Path, detector: str | None = None,
                 result = tracker.track(rec.frame)
                 t = rec.pulse_t_ns
                 recorder.write("/detection/detections",
-                               msg.detections(t, counter, result.tip.detector, result.detections), rec.log_time_ns)
+                               msg.detections(t, counter, result.tip.detector, result.detections, result.chosen),
+                               rec.log_time_ns)
                 recorder.write("/tracking/tip", msg.tip_estimate(t, result.tip), rec.log_time_ns)
                 if progress is not None:
                     progress(k + 1, total)

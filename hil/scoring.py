@@ -9,6 +9,7 @@ error against `/sim/truth` is reported too, without removing the mean.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,16 +44,21 @@ class RecordedRun:
     truth_probe_m: FloatArray
     n_frames: int
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    assumed_speed_m_s: FloatArray = field(default_factory=lambda: np.zeros(0))   # each frame's header
+    tip_speed_m_s: FloatArray = field(default_factory=lambda: np.zeros(0))       # the speed each tip was placed with
+    chosen_speed_m_s: dict[int, float] = field(default_factory=dict)             # stamp -> the tip detection's own
 
 
 def read_run(path: Path) -> RecordedRun:
     tf_t: list[int] = []
     tf_p: list[tuple[float, float, float]] = []
     probe: RigidTransform | None = None
-    tips: list[tuple[int, bool, bool, float, float, float, str]] = []
+    tips: list[tuple[int, bool, bool, float, float, float, str, float]] = []
     truth: list[tuple[int, float, float, float]] = []
     n_frames = 0
-    topics = ["/tf", "/tf_static", "/tracking/tip", "/sim/truth", "/scanner/frame_info"]
+    assumed: list[float] = []
+    chosen_speed: dict[int, float] = {}
+    topics = ["/tf", "/tf_static", "/tracking/tip", "/sim/truth", "/scanner/frame_info", "/detection/detections"]
     for m in read_ros2_messages(str(path), topics=topics):
         topic, msg = m.channel.topic, m.ros_msg
         if topic == "/tf":
@@ -68,11 +74,17 @@ def read_run(path: Path) -> RecordedRun:
                     probe = RigidTransform.from_ros(v, q)
         elif topic == "/tracking/tip":
             tips.append((_stamp_ns(msg.header), bool(msg.detected), bool(msg.valid), float(msg.lateral_m),
-                         float(msg.axial_m), float(msg.score), str(msg.detector)))
+                         float(msg.axial_m), float(msg.score), str(msg.detector),
+                         float(getattr(msg, "sound_speed_m_s", math.nan))))   # recordings before the field: NaN
         elif topic == "/sim/truth":
             truth.append((_stamp_ns(msg.header), msg.point.x, msg.point.y, msg.point.z))
         elif topic == "/scanner/frame_info":
             n_frames += 1
+            assumed.append(float(msg.sound_speed_m_s))
+        elif topic == "/detection/detections":
+            k = int(getattr(msg, "chosen", -1))
+            if 0 <= k < len(msg.detections):
+                chosen_speed[_stamp_ns(msg.header)] = float(getattr(msg.detections[k], "sound_speed_m_s", math.nan))
     if probe is None:
         raise ValueError(f"{path}: no base -> probe transform on /tf_static")
     order = np.argsort(np.asarray(tf_t, dtype=np.int64), kind="stable")
@@ -91,6 +103,9 @@ def read_run(path: Path) -> RecordedRun:
         truth_t_ns=np.asarray([t[0] for t in truth], dtype=np.int64),
         truth_probe_m=np.asarray([t[1:] for t in truth], dtype=np.float64).reshape(-1, 3),
         n_frames=n_frames,
+        assumed_speed_m_s=np.asarray(assumed, dtype=np.float64),
+        tip_speed_m_s=np.asarray([t[7] for t in tips], dtype=np.float64),
+        chosen_speed_m_s=chosen_speed,
     )
 
 
@@ -138,9 +153,32 @@ def score_run(run: RecordedRun, use_validity: bool = True) -> dict[str, Any]:
     return out
 
 
+def sound_speed_summary(run: RecordedRun) -> dict[str, Any]:
+    """What the run assumed and what it measured of the medium's speed (m/s).
+
+    `estimated_m_s`: the speed the last valid tip was placed with (with `tracking.sound_speed:
+    estimate`, the run's pooled estimate at its end); `sd_m_s` and `frames`: the spread and number
+    of the valid tips' own measurements.
+    """
+    finite = run.assumed_speed_m_s[np.isfinite(run.assumed_speed_m_s)]
+    assumed = float(np.median(finite)) if finite.size else math.nan
+    valid_t = run.tip_t_ns[run.tip_valid]
+    own = np.asarray([run.chosen_speed_m_s.get(int(t), math.nan) for t in valid_t], dtype=np.float64)
+    own = own[np.isfinite(own)]
+    placed = run.tip_speed_m_s[run.tip_valid] if run.tip_speed_m_s.size == run.tip_valid.size else np.zeros(0)
+    placed = placed[np.isfinite(placed)]
+
+    def r(v: float) -> float | None:
+        return round(v, 2) if math.isfinite(v) else None
+
+    return {"assumed_m_s": r(assumed), "estimated_m_s": r(float(placed[-1])) if placed.size else None,
+            "sd_m_s": r(float(own.std())) if own.size >= 2 else None, "frames": int(own.size)}
+
+
 def score_recording(path: Path) -> dict[str, Any]:
     run = read_run(path)
     report = score_run(run)
+    report["sound_speed"] = sound_speed_summary(run)
     report["without_validity"] = score_run(run, use_validity=False)
     return report
 

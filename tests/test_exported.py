@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -77,8 +78,10 @@ def test_an_exported_program_is_a_detector_with_the_tracking_layers_amplitude(tm
     # what the program computes, in numpy
     row, col = np.unravel_index(int(np.argmax(np.abs(frame.samples.astype(np.float32)))), frame.samples.shape)
     assert d.label == "source" and d.score == pytest.approx(0.9)
-    assert d.lateral_m == pytest.approx((col - 31.5) * frame.element_pitch_m, abs=1e-9)
-    assert d.axial_m == pytest.approx(1540.0 * row / frame.fs_hz, rel=1e-6)
+    program_x, program_z = (col - 31.5) * frame.element_pitch_m, 1540.0 * row / frame.fs_hz
+    # the tracking layer fits the speed and the apex from where the program placed it (as for every detector)
+    assert math.isfinite(d.sound_speed_m_s)
+    assert math.hypot(d.lateral_m - 2e-3, d.axial_m - 35e-3) < math.hypot(program_x - 2e-3, program_z - 35e-3)
     assert abs(d.lateral_m - 2e-3) < 3e-3 and abs(d.axial_m - 35e-3) < 2e-3    # the toy finds the sphere, roughly
     assert d.amplitude > 0.5                                          # read from the data by the tracking layer
 

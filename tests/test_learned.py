@@ -270,10 +270,10 @@ def test_hil_detect_round_trips(tmp_path: Path, dtype: type) -> None:
     assert [line["frame"] for line in lines] == list(range(len(truth)))
     for line, (x, z) in zip(lines, truth, strict=True):
         for d in line["detections"]:
-            assert set(d) == {"label", "lateral_mm", "axial_mm", "score", "amplitude"}
+            assert set(d) == {"label", "lateral_mm", "axial_mm", "score", "amplitude", "sound_speed_m_s"}
             assert d["label"] in ("source", "artifact") and 0 <= d["score"] <= 1
         tip = line["tip"]
-        assert set(tip) == {"lateral_mm", "axial_mm", "score", "amplitude"}
+        assert set(tip) == {"lateral_mm", "axial_mm", "score", "amplitude", "sound_speed_m_s"}
         assert math.hypot(tip["lateral_mm"] - 1e3 * x, tip["axial_mm"] - 1e3 * z) < 1.0
 
 

@@ -85,16 +85,18 @@ def laser_pulse(pulse: LaserPulse) -> dict[str, Any]:
     }
 
 
-def detections(t_ns: int, frame_sequence: int, detector: str, found: list[Detection]) -> dict[str, Any]:
+def detections(t_ns: int, frame_sequence: int, detector: str, found: list[Detection],
+               chosen: int = -1) -> dict[str, Any]:
     return {
         "header": header(t_ns, PROBE_FRAME),
         "frame_sequence": frame_sequence,
         "detector": detector,
         "detections": [
             {"label": d.label, "lateral_m": float(d.lateral_m), "axial_m": float(d.axial_m),
-             "score": float(d.score), "amplitude": float(d.amplitude)}
+             "score": float(d.score), "amplitude": float(d.amplitude), "sound_speed_m_s": float(d.sound_speed_m_s)}
             for d in found
         ],
+        "chosen": int(chosen),
     }
 
 
@@ -103,6 +105,7 @@ def tip_estimate(t_ns: int, tip: TipEstimate) -> dict[str, Any]:
         "header": header(t_ns, PROBE_FRAME), "frame_sequence": tip.frame_sequence, "detected": tip.detected,
         "valid": tip.valid, "lateral_m": float(tip.lateral_m), "axial_m": float(tip.axial_m),
         "score": float(tip.score), "amplitude": float(tip.amplitude), "detector": tip.detector,
+        "sound_speed_m_s": float(tip.sound_speed_m_s),
     }
 
 

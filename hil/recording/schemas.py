@@ -34,6 +34,7 @@ _DEFS: dict[str, str] = {
         "float32 score              # detector confidence of the chosen detection, 0..1\n"
         "float32 amplitude          # normalised signal amplitude at the chosen detection, 0..1\n"
         "string detector            # which detector produced it\n"
+        "float64 sound_speed_m_s    # the speed of sound this tip was placed with (estimated, or the assumed one)\n"
     ),
     "hil_msgs/FrameInfo": (
         "std_msgs/Header header     # stamp = the laser pulse time (host clock), frame_id = probe\n"
@@ -54,9 +55,11 @@ _DEFS: dict[str, str] = {
         "float64 axial_m            # probe z\n"
         "float32 score\n"
         "float32 amplitude\n"
+        "float64 sound_speed_m_s    # the medium's speed this detection's arrival times gave; NaN: none\n"
     ),
     "hil_msgs/DetectionArray": (
         "std_msgs/Header header\nuint64 frame_sequence\nstring detector\nhil_msgs/Detection[] detections\n"
+        "int32 chosen               # index of the detection tracked as the tip; -1: none\n"
     ),
     "hil_msgs/Event": (
         "std_msgs/Header header\n"

@@ -32,10 +32,12 @@ __all__ = [
     "ApexSearch",
     "Band",
     "CoherentPatch",
+    "aligned_waveform",
     "arc_search",
     "baseband",
     "beamform_points",
     "centroid",
+    "element_lateral_m",
     "fine_apex",
     "lateral_half_window_m",
     "matched_band",
@@ -110,9 +112,12 @@ def lateral_half_window_m(frame: ChannelFrame, lateral_m: float, axial_m: float,
     return max(at_least_m, reach)
 
 
-def _element_lateral_m(frame: ChannelFrame) -> npt.NDArray[np.float32]:
+def element_lateral_m(frame: ChannelFrame) -> npt.NDArray[np.float32]:
     n = frame.n_channels
     return ((np.arange(n, dtype=np.float64) - (n - 1) / 2) * frame.element_pitch_m).astype(np.float32)
+
+
+_element_lateral_m = element_lateral_m
 
 
 def _delayed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band,
@@ -328,6 +333,25 @@ def refine_apex(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, 
         if tried[-1].coherence >= cfg.retry_below_coherence:
             break
     return max(tried, key=lambda a: a.coherence)
+
+
+def aligned_waveform(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band,
+                     arrival_s: npt.NDArray[np.float64], half_window: int
+                     ) -> tuple[npt.NDArray[np.complex128], float]:
+    """Each element's signal along an arrival curve, compared with their sum; and the sum's own delay.
+
+    Returns, per element, sum over the window of conj(stack) x element (complex: its phase at the
+    carrier is minus that element's delay against the stack), and the delay (s) of the stack's
+    envelope centroid against the curve: the part of the delays common to every element.
+    """
+    tau = np.arange(-half_window, half_window + 1, dtype=np.float64)
+    centre = arrival_s * frame.fs_hz - frame.t0_s * frame.fs_hz
+    aligned = _delayed(iq, frame, band, (centre[None, :] + tau[:, None]).astype(np.float32)).astype(np.complex128)
+    stack = aligned.sum(axis=1)
+    power = np.square(np.abs(stack))
+    total = float(power.sum())
+    common_s = float(power @ tau) / total / frame.fs_hz if total > 0 else 0.0
+    return stack.conj() @ aligned, common_s
 
 
 REFLECTION_SHIFTS_M = (0.0, 1e-3, 2e-3, 4e-3, 7e-3, 11e-3, 15e-3)

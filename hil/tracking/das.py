@@ -54,6 +54,7 @@ from hil.tracking.coherent import (
     patch,
 )
 from hil.tracking.detection import Detection
+from hil.tracking.sound_speed import with_measured_speed
 
 __all__ = ["DasConfig", "DasImage", "DelayAndSumDetector", "bench"]
 
@@ -302,8 +303,9 @@ class DelayAndSumDetector:
         # A score is a confidence that this is *the* tip: a blob a third as bright as the frame's
         # brightest is a third as likely to be it, however far it stands out of the noise.
         strongest = max(contrasts, default=0.0)
-        return [dataclasses.replace(d, score=d.score * min(1.0, c / strongest)) if strongest > 0 else d
-                for d, c in zip(detections, contrasts, strict=True)]
+        scored = [dataclasses.replace(d, score=d.score * min(1.0, c / strongest)) if strongest > 0 else d
+                  for d, c in zip(detections, contrasts, strict=True)]
+        return with_measured_speed(frame, scored, iq, t.band)
 
 
 def bench(n_frames: int = 200, seed: int = 0) -> dict[str, float]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal, Protocol, runtime_checkable
 
@@ -16,6 +17,9 @@ class Detection:
 
     `amplitude` is the normalised signal at the detection's peak (0..1; 0 when the peak lies
     outside the recorded aperture); the selection rule weighs it against `score`.
+    `sound_speed_m_s` is the medium's speed this detection's own arrival times gave, fitted jointly
+    with its position (`sound_speed.fit_speed`); NaN where they did not determine one, and then the
+    position is the one placed with the frame's assumed speed.
     """
 
     label: DetectionLabel
@@ -23,6 +27,7 @@ class Detection:
     axial_m: float
     score: float
     amplitude: float
+    sound_speed_m_s: float = math.nan
 
 
 @runtime_checkable

@@ -35,6 +35,7 @@ from drivers.interfaces import ChannelFrame
 from hil.checksums import check_sidecar, sha256_file
 from hil.tracking.amplitude import signal_amplitude
 from hil.tracking.detection import Detection, DetectionLabel
+from hil.tracking.sound_speed import with_measured_speed
 
 __all__ = ["EXPORTED_SUFFIX", "ExportedDetector", "is_exported"]
 
@@ -98,7 +99,7 @@ class ExportedDetector:
                                  "(source) or 1 (artifact), score in 0..1, axial_m >= 0")
             found.append(Detection(_LABELS[int(label)], lateral_m, axial_m, score,
                                    signal_amplitude(frame, lateral_m, axial_m)))
-        return found
+        return with_measured_speed(frame, found, focus_first=True)
 
 
 def _check_form(path: Path, out: object) -> None:

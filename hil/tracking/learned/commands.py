@@ -20,10 +20,19 @@ def _progress(console: Console) -> Progress:
                     transient=False)
 
 
+def _check_assumed_speed(speed_m_s: float, bad_input: BadInput) -> None:
+    from hil.tracking.sound_speed import SPEED_RANGE_M_S, speed_in_range
+
+    if not speed_in_range(speed_m_s):
+        lo, hi = SPEED_RANGE_M_S
+        raise bad_input(f"--assumed-sound-speed: {speed_m_s} m/s is not in {lo:.0f}-{hi:.0f}")
+
+
 def dataset_command(out: Path, frames: int, seed: int, variant: str, shard_frames: int, console: Console,
-                    bad_input: BadInput) -> None:
+                    bad_input: BadInput, assumed_sound_speed_m_s: float = 1540.0) -> None:
     from hil.tracking.learned.dataset import VARIANTS, write_dataset
 
+    _check_assumed_speed(assumed_sound_speed_m_s, bad_input)
     if variant not in VARIANTS:
         raise bad_input(f"--variant: {variant!r} is not one of {', '.join(VARIANTS)}")
     if frames < 1 or shard_frames < 1:
@@ -34,7 +43,8 @@ def dataset_command(out: Path, frames: int, seed: int, variant: str, shard_frame
     with _progress(console) as bar:
         task = bar.add_task(f"rendering {variant}", total=frames, info="")
         manifest = write_dataset(out, frames, seed, variant, shard_frames,
-                                 progress=lambda done: bar.update(task, completed=done))
+                                 progress=lambda done: bar.update(task, completed=done),
+                                 assumed_sound_speed_m_s=assumed_sound_speed_m_s)
     wall = time.perf_counter() - t
     console.print(f"{frames} frames ({len(manifest['shards'])} shards) in {out} in {wall:.1f} s "  # type: ignore[arg-type]
                   f"({frames / wall:.0f} frames/s)")
@@ -101,12 +111,15 @@ def detect_command(frames: Path, out: Path, detector: str, console: Console, bad
 
 
 def evaluate_command(data: Path | None, frames: int, seed: int, detectors: str, json_out: Path | None,
-                     console: Console, bad_input: BadInput, precision: str = "auto") -> None:
+                     console: Console, bad_input: BadInput, precision: str = "auto",
+                     assumed_sound_speed_m_s: float = 1540.0) -> None:
     from hil.tracking.learned.evaluate import evaluate, print_table
 
+    _check_assumed_speed(assumed_sound_speed_m_s, bad_input)
     names = [d.strip() for d in detectors.split(",") if d.strip()]
     try:
-        figures = evaluate(names, data=data, n_frames=frames, seed=seed, console=console, precision=precision)
+        figures = evaluate(names, data=data, n_frames=frames, seed=seed, console=console, precision=precision,
+                           assumed_sound_speed_m_s=assumed_sound_speed_m_s)
     except ValueError as exc:
         raise bad_input(str(exc)) from None
     print_table(figures, console)

@@ -15,8 +15,11 @@ On-disk format (a folder):
   - `channel_data` int16 [N, S, C]: the frames, row = time sample, column = element (element i at
     lateral (i - (C - 1) / 2) * pitch, depth 0);
   - `fs_hz` float64 scalar, `element_pitch_m` float64 scalar;
-  - `sound_speed_m_s` float64 [N], `t0_s` float64 [N] (time of sample 0 after the pulse),
-    `snr_db` float64 [N];
+  - `sound_speed_m_s` float64 [N]: the medium's speed, a label like the positions (a real rig never
+    knows it); `assumed_sound_speed_m_s` float64 [N]: what the scanner's sequence assumes, the
+    header a detector is given (1540 m/s unless `hil dataset --assumed-sound-speed` says otherwise;
+    shards written before the field read as 1540);
+  - `t0_s` float64 [N] (time of sample 0 after the pulse), `snr_db` float64 [N];
   - labels, one row per source or artifact: `label_frame` int32 [M] (frame index in the shard),
     `label_class` int8 [M] (0 source, 1 artifact), `label_lateral_m`, `label_axial_m` float64 [M]
     (the centre of a source; the apex of an artifact: reflector lateral, reflector axial + shift),
@@ -67,6 +70,7 @@ Variant = Literal["amplitude_aware", "point_source"]
 VARIANTS: tuple[Variant, ...] = ("amplitude_aware", "point_source")
 CLASS_SOURCE, CLASS_ARTIFACT = 0, 1
 DEFAULT_SHARD_FRAMES = 2000
+DEFAULT_ASSUMED_SOUND_SPEED_M_S = 1540.0   # the Vantage sequence default (Resource.Parameters.speedOfSound)
 
 
 def point_source_scene(rng: np.random.Generator) -> Scene:
@@ -118,6 +122,16 @@ class Shard:
     label_axial_m: npt.NDArray[np.float64]
     label_amplitude: npt.NDArray[np.float64]
     label_diameter_m: npt.NDArray[np.float64]
+    assumed_sound_speed_m_s: npt.NDArray[np.float64] | None = None   # None: every frame at the default
+
+    def __post_init__(self) -> None:
+        if self.assumed_sound_speed_m_s is None:
+            self.assumed_sound_speed_m_s = np.full(self.n_frames, DEFAULT_ASSUMED_SOUND_SPEED_M_S)
+
+    def header_speed_m_s(self, frame: int) -> float:
+        """The speed frame `frame`'s header carries: the scanner's assumption, never the medium's."""
+        assert self.assumed_sound_speed_m_s is not None
+        return float(self.assumed_sound_speed_m_s[frame])
 
     @property
     def n_frames(self) -> int:
@@ -129,7 +143,8 @@ class Shard:
 
 
 def render_shard(geometry: ProbeGeometry, variant: str, seed: int, index: int, n_frames: int,
-                 keep: Callable[[Scene], bool] | None = None) -> Shard:
+                 keep: Callable[[Scene], bool] | None = None,
+                 assumed_sound_speed_m_s: float = DEFAULT_ASSUMED_SOUND_SPEED_M_S) -> Shard:
     """`n_frames` frames of the variant's scenes; with `keep`, only scenes it accepts (drawn until enough are)."""
     rng = np.random.default_rng([seed, index])
     make = SCENE_MAKERS[variant]
@@ -154,6 +169,7 @@ def render_shard(geometry: ProbeGeometry, variant: str, seed: int, index: int, n
         label_axial_m=table[:, 3].copy(),
         label_amplitude=table[:, 4].copy(),
         label_diameter_m=table[:, 5].copy(),
+        assumed_sound_speed_m_s=np.full(len(scenes), assumed_sound_speed_m_s, dtype=np.float64),
     )
 
 
@@ -177,6 +193,7 @@ def load_shard(path: Path) -> Shard:
             label_axial_m=z["label_axial_m"],
             label_amplitude=z["label_amplitude"],
             label_diameter_m=z["label_diameter_m"],
+            assumed_sound_speed_m_s=z["assumed_sound_speed_m_s"] if "assumed_sound_speed_m_s" in z.files else None,
         )
 
 
@@ -214,6 +231,7 @@ def write_dataset(
     shard_frames: int = DEFAULT_SHARD_FRAMES,
     geometry: ProbeGeometry | None = None,
     progress: Callable[[int], None] | None = None,
+    assumed_sound_speed_m_s: float = DEFAULT_ASSUMED_SOUND_SPEED_M_S,
 ) -> dict[str, object]:
     """Render `n_frames` into `out` (created); returns the manifest. `progress(frames_done)`."""
     if variant not in SCENE_MAKERS:
@@ -226,7 +244,8 @@ def write_dataset(
     done = 0
     for index in range(math.ceil(n_frames / shard_frames)):
         count = min(shard_frames, n_frames - done)
-        shard = render_shard(geometry, variant, seed, index, count)
+        shard = render_shard(geometry, variant, seed, index, count,
+                             assumed_sound_speed_m_s=assumed_sound_speed_m_s)
         name = f"shard-{index:05d}.npz"
         save_shard(out / name, shard)
         names.append(name)
@@ -240,6 +259,7 @@ def write_dataset(
         "frames": n_frames,
         "shard_frames": shard_frames,
         "shards": names,
+        "assumed_sound_speed_m_s": assumed_sound_speed_m_s,
         "geometry": asdict(geometry),
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")

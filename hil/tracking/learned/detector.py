@@ -51,6 +51,7 @@ from hil.tracking.learned.model import (
     temporal_as_2d,
 )
 from hil.tracking.learned.waveforms import WaveformHead, locate_waveforms, placement_band, waveform_features
+from hil.tracking.sound_speed import with_measured_speed
 
 __all__ = ["MODELS_DIR", "LearnedDetector", "ProximalRule", "bench_inference", "default_weights"]
 
@@ -147,7 +148,7 @@ class LearnedDetector:
             x, z = w.apex.lateral_m, w.apex.axial_m
             found.append(Detection(_LABELS[k], x, z, float(p[k]), signal_amplitude(frame, x, z)))
         found.sort(key=lambda d: -d.score)
-        return found[: self.max_detections]
+        return with_measured_speed(frame, found[: self.max_detections], iq, placement_band(frame))
 
 
 class ProximalRule:

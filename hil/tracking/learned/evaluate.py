@@ -42,16 +42,25 @@ def _stats(err_mm: list[float]) -> dict[str, float]:
             "p95_abs": round(float(np.percentile(np.abs(a), 95)), 4)}
 
 
-def _test_shards(data: Path | None, n_frames: int, seed: int) -> list[Shard]:
+def _speed_stats(err_m_s: list[float]) -> dict[str, float]:
+    if not err_m_s:
+        return {"n": 0, "mean": math.nan, "median_abs": math.nan, "p95_abs": math.nan}
+    a = np.asarray(err_m_s)
+    return {"n": int(a.size), "mean": round(float(a.mean()), 2), "median_abs": round(float(np.median(np.abs(a))), 2),
+            "p95_abs": round(float(np.percentile(np.abs(a), 95)), 2)}
+
+
+def _test_shards(data: Path | None, n_frames: int, seed: int, assumed_sound_speed_m_s: float) -> list[Shard]:
     if data is not None:
         load_manifest(data)
         return list(iter_shards(data))
-    return [render_shard(ProbeGeometry(), "amplitude_aware", seed, 0, n_frames)]
+    return [render_shard(ProbeGeometry(), "amplitude_aware", seed, 0, n_frames,
+                         assumed_sound_speed_m_s=assumed_sound_speed_m_s)]
 
 
 def evaluate(names: list[str], data: Path | None = None, n_frames: int = 1000, seed: int = 12345,
              match_mm: float = 2.0, error_mm: float = 5.0, console: Console | None = None,
-             precision: str = "auto") -> dict[str, Any]:
+             precision: str = "auto", assumed_sound_speed_m_s: float = 1540.0) -> dict[str, Any]:
     if not names:
         raise ValueError("--detectors: no detector named")
     detectors = []
@@ -60,9 +69,10 @@ def evaluate(names: list[str], data: Path | None = None, n_frames: int = 1000, s
             detectors.append(make_detector(name, precision=precision))
         except ConfigError as exc:
             raise ValueError(f"--detectors: {exc}") from None
-    shards = _test_shards(data, n_frames, seed)
+    shards = _test_shards(data, n_frames, seed, assumed_sound_speed_m_s)
     spec = SelectionSpec()
-    figures: dict[str, Any] = {"test_set": str(data) if data else f"rendered amplitude_aware, seed {seed}",
+    figures: dict[str, Any] = {"test_set": str(data) if data else (f"rendered amplitude_aware, seed {seed}, header "
+                                                                  f"{assumed_sound_speed_m_s:.0f} m/s"),
                                "frames": sum(s.n_frames for s in shards), "match_mm": match_mm,
                                "error_mm": error_mm, "detectors": {}}
     for name, det in zip(names, detectors, strict=True):
@@ -72,10 +82,11 @@ def evaluate(names: list[str], data: Path | None = None, n_frames: int = 1000, s
         errs: dict[str, dict[str, list[float]]] = {}
         tip_errs: dict[str, dict[str, list[float]]] = {}
         times: list[float] = []
+        speed_errs: dict[str, list[float]] = {}    # per detected source: measured - medium, m/s
         for shard in shards:
             half_aperture = shard.channel_data.shape[2] * shard.element_pitch_m / 2
             for f in range(shard.n_frames):
-                frame = ChannelFrame(shard.channel_data[f], shard.fs_hz, float(shard.sound_speed_m_s[f]),
+                frame = ChannelFrame(shard.channel_data[f], shard.fs_hz, shard.header_speed_m_s(f),
                                      shard.element_pitch_m, float(shard.t0_s[f]), f, f, 0)
                 t = time.perf_counter()
                 dets = det.detect(frame)
@@ -96,6 +107,9 @@ def evaluate(names: list[str], data: Path | None = None, n_frames: int = 1000, s
                         dist, best = min(cands, key=lambda c: c[0])
                         if dist <= match_mm:
                             found_in, found_out = found_in + inside, found_out + (not inside)
+                            if math.isfinite(best.sound_speed_m_s):
+                                speed_errs.setdefault(where, []).append(
+                                    best.sound_speed_m_s - float(shard.sound_speed_m_s[f]))
                         if dist <= error_mm:
                             for key in (where, snr_key, f"{where}_{snr_key}"):
                                 e = errs.setdefault(key, {"lateral": [], "axial": []})
@@ -133,6 +147,8 @@ def evaluate(names: list[str], data: Path | None = None, n_frames: int = 1000, s
                                 for k, v in sorted(errs.items())},
             "tip_error_mm": {k: {axis: _stats(v[axis]) for axis in ("lateral", "axial")}
                              for k, v in sorted(tip_errs.items())},
+            "speed_error_m_s": {k: _speed_stats(v) for k, v in sorted(speed_errs.items())}
+                               | {"all": _speed_stats([e for v in speed_errs.values() for e in v])},
             "detect_ms_median": round(1e3 * float(np.median(times)), 3),
             "wall_s": round(time.perf_counter() - t_start, 1),
             "checksum": getattr(det, "checksum", ""),
@@ -143,10 +159,16 @@ def evaluate(names: list[str], data: Path | None = None, n_frames: int = 1000, s
     return figures
 
 
+def _speed_cell(stats: dict[str, float] | None) -> str:
+    if not stats or not stats["n"]:
+        return ""
+    return f"{stats['median_abs']:.1f} / {stats['p95_abs']:.1f}"
+
+
 def print_table(figures: dict[str, Any], console: Console) -> None:
     table = Table(title=f"hil evaluate: {figures['frames']} frames ({figures['test_set']})")
     for col in ("detector", "recall", "in / out", "artifact as tip", "split", "lateral mean / med / p95 mm",
-                "axial mean / med / p95 mm", "n", "ms/frame"):
+                "axial mean / med / p95 mm", "n", "|speed error| med / p95 m/s", "ms/frame"):
         table.add_column(col)
     for name, d in figures["detectors"].items():
         first = True
@@ -161,6 +183,7 @@ def print_table(figures: dict[str, Any], console: Console) -> None:
                 f"{100 * d['artifact_chosen_as_tip_rate']:.2f} %" if first else "", split,
                 f"{lat['mean']:+.3f} / {lat['median_abs']:.3f} / {lat['p95_abs']:.3f}",
                 f"{ax['mean']:+.3f} / {ax['median_abs']:.3f} / {ax['p95_abs']:.3f}", str(lat["n"]),
+                _speed_cell(d["speed_error_m_s"].get(split)),
                 f"{d['detect_ms_median']:.2f}" if first else "")
             first = False
     console.print(table)

@@ -6,14 +6,17 @@ samples), `fs_hz` (scalar), `sound_speed_m_s` (scalar or [N]), `element_pitch_m`
 optional `t0_s` (scalar or [N]: time of sample 0 after the pulse; default 0).
 
 Output (`DETECTIONS.jsonl`), one line per frame:
-{"frame": i, "detections": [{"label", "lateral_mm", "axial_mm", "score", "amplitude"}, ...],
- "tip": {"lateral_mm", "axial_mm", "score", "amplitude"} | null}, `tip` being the selection result
-(0.4 score + 0.6 amplitude; score alone at amplitude 0) of that frame alone.
+{"frame": i, "detections": [{"label", "lateral_mm", "axial_mm", "score", "amplitude", "sound_speed_m_s"}, ...],
+ "tip": {"lateral_mm", "axial_mm", "score", "amplitude", "sound_speed_m_s"} | null}, `tip` being the selection
+result (0.4 score + 0.6 amplitude; score alone at amplitude 0) of that frame alone. `sound_speed_m_s`
+is the medium's speed the detection's own arrival times gave (null where they gave none), and the
+position is placed with it; the frames' `sound_speed_m_s` is the scanner's assumed speed.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -112,7 +115,8 @@ def load_frames_file(path: Path) -> FramesFile:
 
 def _det_json(d: Detection) -> dict[str, Any]:
     return {"label": d.label, "lateral_mm": round(1e3 * d.lateral_m, 4), "axial_mm": round(1e3 * d.axial_m, 4),
-            "score": round(d.score, 5), "amplitude": round(d.amplitude, 5)}
+            "score": round(d.score, 5), "amplitude": round(d.amplitude, 5),
+            "sound_speed_m_s": round(d.sound_speed_m_s, 2) if math.isfinite(d.sound_speed_m_s) else None}
 
 
 def detections_json(frame_index: int, found: list[Detection], spec: SelectionSpec | None = None) -> dict[str, Any]:

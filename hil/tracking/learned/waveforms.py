@@ -442,6 +442,7 @@ def fit_head(weights: Path, n_frames: int = 8000, seed: int = 777, match_mm: flo
     from hil.tracking.learned.dataset import render_shard, scene_labels
     from hil.tracking.learned.detector import LearnedDetector
     from hil.tracking.learned.train import sha256_of
+    from hil.tracking.sound_speed import place_at_speed
     from sim_backends.acoustics import ProbeGeometry, Scene
 
     def in_stratum(scene: Scene) -> bool:
@@ -460,13 +461,17 @@ def fit_head(weights: Path, n_frames: int = 8000, seed: int = 777, match_mm: flo
     natural_in_stratum = 0
     for k, shard in enumerate(shards):
         for f in range(shard.n_frames):
-            frame = ChannelFrame(shard.channel_data[f], shard.fs_hz, float(shard.sound_speed_m_s[f]),
+            frame = ChannelFrame(shard.channel_data[f], shard.fs_hz, shard.header_speed_m_s(f),
                                  shard.element_pitch_m, float(shard.t0_s[f]), f, f, 0)
             out, peaks = det.network(frame)
             waves = locate_waveforms(frame, peaks, out, det.config)
             rows = shard.labels_of(f)
-            labels = [(int(shard.label_class[r]), float(shard.label_lateral_m[r]), float(shard.label_axial_m[r]))
-                      for r in rows]
+            # the waveforms lie where the header's speed puts them: the labels are moved there too
+            xe = _element_lateral_m(frame)
+            medium = float(shard.sound_speed_m_s[f])
+            labels = [(int(shard.label_class[r]),
+                       *place_at_speed(float(shard.label_lateral_m[r]), float(shard.label_axial_m[r]), medium,
+                                       frame.sound_speed_m_s, xe)) for r in rows]
             hard = hard_pair([(c, x, z, float(shard.label_amplitude[r])) for (c, x, z), r in zip(labels, rows,
                                                                                                  strict=True)])
             natural_in_stratum += int(hard and k == 0)

@@ -1,0 +1,195 @@
+"""The medium's speed of sound, measured from one waveform's arrival times; and placing at a speed.
+
+Why it can be measured at all: the laser pulse is time zero, so each element records the one-way
+time t_i = |source - e_i| / c. Squared, c^2 t_i^2 = (x_i - x)^2 + z^2 is a parabola in the
+element's lateral position x_i whose leading coefficient is 1 / c^2 wherever the source lies: the
+curvature of the arrival curve across the 64 elements is what tells speed from depth. A Vantage
+only knows the speed its sequence assumes (`ChannelFrame.sound_speed_m_s`), so every detector
+first places a waveform with that speed and this module then fits (x, z, c) jointly.
+
+How the times are read: with the waveform's arrival curve at the assumed speed as a first guess,
+each element's signal is aligned along it and compared with the sum over elements (the waveform as
+the array sees it); the phase of that comparison at the carrier is the element's residual delay,
+finer than a sample. Residual delays within a half carrier period are unambiguous, which a first
+guess from any speed in 1300-1800 m/s meets once the apex has been placed at that speed (the
+placement absorbs most of a speed error into the apex position; what is left is the curvature).
+A weighted Gauss-Newton step on (x, z, c), with the residuals read again at the new curve, is
+done `iterations` times. Weights are the elements' coherent energy, so dead or saturated
+elements and those the waveform does not reach count for little.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+import numpy.typing as npt
+
+from drivers.interfaces import ChannelFrame
+from hil.tracking.amplitude import DEFAULT_CENTRE_FREQUENCY_HZ
+from hil.tracking.coherent import (
+    MATCHED_FRACTIONAL_BANDWIDTH,
+    Band,
+    aligned_waveform,
+    baseband,
+    element_lateral_m,
+    fine_apex,
+    matched_band,
+)
+from hil.tracking.detection import Detection
+
+__all__ = ["SPEED_RANGE_M_S", "SpeedFit", "fit_speed", "place_at_speed", "speed_in_range", "with_measured_speed"]
+
+SPEED_RANGE_M_S = (1300.0, 1800.0)    # what a header, a protocol number or an estimate may be
+MAX_RMS_CYCLES = 0.125                # a fit whose times scatter more than this (carrier cycles) did not lock on
+
+
+def speed_in_range(speed_m_s: float) -> bool:
+    """Whether a speed (a header's, a protocol's) is one a medium of this kind can have; False for NaN."""
+    return SPEED_RANGE_M_S[0] <= speed_m_s <= SPEED_RANGE_M_S[1]
+
+
+@dataclass(frozen=True)
+class SpeedFit:
+    """A waveform's apex and the medium's speed, fitted together from its arrival times."""
+
+    lateral_m: float
+    axial_m: float
+    speed_m_s: float
+    rms_residual_s: float        # weighted rms of the arrival times about the fitted curve
+    weight: float                # the fit's confidence in the speed: 1 / its variance (s^2/m^2)
+
+
+def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, lateral_m: float,
+              axial_m: float, iterations: int = 3, half_window_s: float = 1.2e-6) -> SpeedFit | None:
+    """(x, z, c) of the waveform whose apex lies at (`lateral_m`, `axial_m`) at the frame's speed.
+
+    None when the arrival times do not determine a speed in `SPEED_RANGE_M_S` (too few elements
+    reached, or a fit that walks off).
+    """
+    xe = element_lateral_m(frame).astype(np.float64)
+    fc = band.carrier_bin * frame.fs_hz / band.n_samples
+    x, z, c = lateral_m, max(axial_m, 1e-3), frame.sound_speed_m_s
+    half = max(2, math.ceil(half_window_s * frame.fs_hz))
+    for _ in range(iterations):
+        dist = np.hypot(x - xe, z)
+        arrival_s = dist / c
+        g, common_s = aligned_waveform(iq, frame, band, arrival_s, half)
+        energy = np.abs(g)
+        if float(energy.max()) <= 0.0:
+            return None
+        w = energy ** 2
+        w /= float(w.max())
+        residual_s = common_s - np.angle(g) / (2 * math.pi * fc)        # measured minus modelled
+        w *= _robust_weights(residual_s, w)
+        # Gauss-Newton on t_i = dist_i / c over (x, z, 1/c): linear in the slowness
+        slowness = 1.0 / c
+        jac = np.stack([(x - xe) / dist * slowness, z / dist * slowness, dist], axis=1)
+        wj = jac * w[:, None]
+        normal = jac.T @ wj
+        rhs = wj.T @ residual_s
+        try:
+            step = np.linalg.solve(normal, rhs)
+        except np.linalg.LinAlgError:
+            return None
+        x += float(step[0])
+        z += float(step[1])
+        slowness += float(step[2])
+        if not (slowness > 0 and z > 0):
+            return None
+        c = 1.0 / slowness
+        if not SPEED_RANGE_M_S[0] * 0.9 <= c <= SPEED_RANGE_M_S[1] * 1.1:
+            return None
+    dist = np.hypot(x - xe, z)
+    g, common_s = aligned_waveform(iq, frame, band, dist / c, half)
+    w = np.abs(g) ** 2
+    w /= max(float(w.max()), 1e-30)
+    residual_s = common_s - np.angle(g) / (2 * math.pi * fc)
+    rms = math.sqrt(float(w @ residual_s**2) / max(float(w.sum()), 1e-30))
+    jac = np.stack([(x - xe) / dist / c, z / dist / c, dist], axis=1)
+    normal = jac.T @ (jac * w[:, None])
+    try:
+        cov = np.linalg.inv(normal) * max(rms, 1e-10) ** 2
+    except np.linalg.LinAlgError:
+        return None
+    var_slowness = float(cov[2, 2])
+    if not (SPEED_RANGE_M_S[0] <= c <= SPEED_RANGE_M_S[1]) or var_slowness <= 0 or rms * fc > MAX_RMS_CYCLES:
+        return None
+    return SpeedFit(x, z, c, rms, 1.0 / var_slowness)
+
+
+def _robust_weights(residual_s: npt.NDArray[np.float64], w: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Tukey's biweight on the residuals about their weighted median.
+
+    Why: where another waveform (a reflection a few millimetres away) overlaps this one on some
+    elements, their phases are those of the mixture; those elements are outliers of the curve,
+    and a plain least-squares fit bends towards them.
+    """
+    order = np.argsort(residual_s)
+    cum = np.cumsum(w[order])
+    centre = float(residual_s[order][np.searchsorted(cum, cum[-1] / 2)])
+    dev = np.abs(residual_s - centre)
+    order = np.argsort(dev)
+    cum = np.cumsum(w[order])
+    scale = max(1.4826 * float(dev[order][np.searchsorted(cum, cum[-1] / 2)]), 2e-9)
+    u = dev / (4.685 * scale)
+    out: npt.NDArray[np.float64] = np.where(u < 1.0, np.square(1.0 - np.square(u)), 0.0)
+    return out
+
+
+def place_at_speed(lateral_m: float, axial_m: float, speed_m_s: float, new_speed_m_s: float,
+                   element_lateral_m: npt.NDArray[np.float64], iterations: int = 3) -> tuple[float, float]:
+    """The apex whose arrival curve at `new_speed_m_s` best matches that of (x, z) at `speed_m_s`.
+
+    Why: a detection is placed with its own speed estimate, which is noisy; the tracker places the
+    tip with the run's pooled estimate instead. The arrival times are what was measured; only their
+    reading as a position changes. Least squares over the elements, Gauss-Newton from the
+    parabola's closed form (x' = x c'^2 / c^2).
+    """
+    xe = element_lateral_m
+    if speed_m_s == new_speed_m_s:
+        return lateral_m, axial_m
+    t = np.hypot(lateral_m - xe, axial_m) / speed_m_s
+    ratio = (new_speed_m_s / speed_m_s) ** 2
+    x = lateral_m * ratio
+    s = ratio * (lateral_m**2 + axial_m**2) + (ratio - 1.0) * float(np.mean(xe**2))
+    z = math.sqrt(max(s - x * x, 1e-8))
+    target = new_speed_m_s * t
+    for _ in range(iterations):
+        dist = np.hypot(x - xe, z)
+        jac = np.stack([(x - xe) / dist, z / dist], axis=1)
+        step, *_ = np.linalg.lstsq(jac, target - dist, rcond=None)
+        x += float(step[0])
+        z = max(z + float(step[1]), 1e-4)
+    return x, z
+
+
+def with_measured_speed(frame: ChannelFrame, found: list[Detection], iq: npt.NDArray[np.complex64] | None = None,
+                        band: Band | None = None, focus_first: bool = False) -> list[Detection]:
+    """Each detection placed at the speed its own arrival times give, with that speed.
+
+    A detection whose times do not determine a speed keeps the position placed with the frame's
+    assumed speed, and NaN as its speed. `focus_first`: the positions are rough (a program of
+    one's own may place an apex on a waveform's edge rather than its centre): the beamformer
+    focuses each one at the assumed speed before the fit, which needs a start within a fraction
+    of a cycle.
+    """
+    if not found:
+        return found
+    if band is None:
+        band = matched_band(frame.n_samples, frame.fs_hz, DEFAULT_CENTRE_FREQUENCY_HZ, MATCHED_FRACTIONAL_BANDWIDTH)
+    if iq is None:
+        iq = baseband(frame, band)
+    out = []
+    for d in found:
+        x, z = d.lateral_m, d.axial_m
+        if focus_first:
+            apex = fine_apex(iq, frame, band, x, z)
+            x, z = apex.lateral_m, apex.axial_m
+        fit = fit_speed(iq, frame, band, x, z)
+        if fit is None:
+            out.append(replace(d, sound_speed_m_s=math.nan))
+        else:
+            out.append(replace(d, lateral_m=fit.lateral_m, axial_m=fit.axial_m, sound_speed_m_s=fit.speed_m_s))
+    return out

@@ -1,0 +1,180 @@
+"""The medium's speed of sound: measured from the data, pooled by the tracker, never read from a header.
+
+The frames here carry the scanner's assumed 1540 m/s while the medium is slower or faster, as on a
+real rig (a water bath is about 1480 m/s); the estimator must recover the medium's speed from the
+arrival times alone.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from drivers.interfaces import ChannelFrame
+from hil.cli import app
+from hil.config import ConfigError, TrackingSpec, load_protocol
+from hil.tracking.coherent import baseband, matched_band
+from hil.tracking.das import DelayAndSumDetector
+from hil.tracking.detection import Detection
+from hil.tracking.sound_speed import fit_speed, place_at_speed
+from hil.tracking.tracker import Tracker
+from sim_backends.acoustics import ProbeGeometry, Sphere, render_frame
+
+ROOT = Path(__file__).resolve().parents[1]
+PROTOCOL = ROOT / "protocols" / "lateral_sweep.yaml"
+
+GEOMETRY = ProbeGeometry()
+ASSUMED = 1540.0
+XE = (np.arange(GEOMETRY.n_elements) - (GEOMETRY.n_elements - 1) / 2) * GEOMETRY.pitch_m
+
+
+def _frame(medium_m_s: float, lateral_m: float, axial_m: float, seed: int, snr_db: float | None = 0.0,
+           header_m_s: float = ASSUMED) -> ChannelFrame:
+    rng = np.random.default_rng(seed)
+    data = render_frame(GEOMETRY, [Sphere(lateral_m, axial_m, 1.5e-3, 1.0)], medium_m_s, snr_db, rng)
+    return ChannelFrame(data, GEOMETRY.fs_hz, header_m_s, GEOMETRY.pitch_m, 0.0, seed, seed, 0)
+
+
+def _apex_at_assumed_speed(medium_m_s: float, lateral_m: float, axial_m: float) -> tuple[float, float]:
+    """Where a detector placing with the header's speed puts the source (its arrival curve read at 1540)."""
+    return place_at_speed(lateral_m, axial_m, medium_m_s, ASSUMED, XE)
+
+
+@pytest.mark.parametrize(("medium", "lateral_mm", "axial_mm"), [
+    (1440.0, 0.0, 40.0), (1482.0, -5.0, 30.0), (1540.0, 3.0, 60.0), (1620.0, 6.0, 45.0),
+    (1482.0, 25.0, 40.0), (1600.0, -40.0, 50.0),
+])
+def test_the_estimator_recovers_the_medium_speed_from_a_1540_header(medium, lateral_mm, axial_mm):
+    x, z = lateral_mm * 1e-3, axial_mm * 1e-3
+    errors = []
+    for seed in range(4):
+        frame = _frame(medium, x, z, seed)
+        band = matched_band(frame.n_samples, frame.fs_hz, 2.7e6, 0.74)
+        x0, z0 = _apex_at_assumed_speed(medium, x, z)
+        fit = fit_speed(baseband(frame, band), frame, band, x0 + 0.2e-3, z0 - 0.2e-3)
+        assert fit is not None
+        errors.append(fit.speed_m_s - medium)
+        inside = abs(x) < GEOMETRY.n_elements * GEOMETRY.pitch_m / 2
+        # the README claims a median |error| of a few m/s; 10 m/s is the issue's bound
+        assert abs(fit.speed_m_s - medium) < (10.0 if inside else 25.0)
+        assert math.hypot(fit.lateral_m - x, fit.axial_m - z) < (0.3e-3 if inside else 2e-3)
+    assert abs(float(np.median(errors))) < (5.0 if abs(x) < 10e-3 else 15.0)
+
+
+def test_a_noiseless_source_is_fitted_to_a_fraction_of_a_metre_per_second():
+    frame = _frame(1482.0, 2e-3, 35e-3, 0, snr_db=None)
+    band = matched_band(frame.n_samples, frame.fs_hz, 2.7e6, 0.74)
+    x0, z0 = _apex_at_assumed_speed(1482.0, 2e-3, 35e-3)
+    fit = fit_speed(baseband(frame, band), frame, band, x0, z0)
+    assert fit is not None
+    assert abs(fit.speed_m_s - 1482.0) < 1.0
+    assert abs(fit.lateral_m - 2e-3) < 20e-6 and abs(fit.axial_m - 35e-3) < 30e-6
+
+
+def test_placing_at_another_speed_keeps_the_arrival_times():
+    """The arrival curve read at another speed: the same times, up to the curvature no apex can match."""
+    for x, z in ((0.0, 0.04), (0.03, 0.05), (-0.06, 0.08)):
+        x2, z2 = place_at_speed(x, z, 1540.0, 1482.0, XE)
+        t1 = np.hypot(x - XE, z) / 1540.0
+        t2 = np.hypot(x2 - XE, z2) / 1482.0
+        assert abs(float(np.mean(t1 - t2))) < 1e-9        # least squares: no offset left
+        assert np.max(np.abs(t1 - t2)) < 40e-9            # the 4 % speed's curvature: under half a sample
+        assert (x2, z2) != (x, z)
+        assert place_at_speed(x2, z2, 1482.0, 1540.0, XE) == pytest.approx((x, z), abs=1e-6)
+
+
+def test_delay_and_sum_reports_the_measured_speed_and_places_with_it():
+    frame = _frame(1482.0, 1e-3, 40e-3, 3)
+    found = DelayAndSumDetector().detect(frame)
+    assert found
+    best = min(found, key=lambda d: math.hypot(d.lateral_m - 1e-3, d.axial_m - 40e-3))
+    assert abs(best.sound_speed_m_s - 1482.0) < 10.0
+    assert abs(best.axial_m - 40e-3) < 0.15e-3            # at 1540 it would be 1.6 mm deeper
+
+
+class _Fixed:
+    name = "fixed"
+
+    def __init__(self, found: list[Detection]) -> None:
+        self.found = found
+
+    def detect(self, frame: ChannelFrame) -> list[Detection]:
+        return self.found
+
+
+def _tracked(spec: TrackingSpec, speeds: list[float], header: float = ASSUMED) -> list:
+    frame = ChannelFrame(np.zeros((1024, 64), np.int16), GEOMETRY.fs_hz, header, GEOMETRY.pitch_m, 0.0, 0, 0, 0)
+    tracker = Tracker(_Fixed([]), spec)
+    tips = []
+    for s in speeds:
+        tracker.detector = _Fixed([Detection("source", 0.01, 0.04, 0.95, 0.8, s)])   # type: ignore[assignment]
+        tips.append(tracker.track(frame).tip)
+    return tips
+
+
+def test_the_tracker_pools_the_valid_frames_and_places_every_tip_with_the_pool():
+    speeds = [1470.0] * 4 + [1481.0, 1600.0, 1483.0, 1482.0, 1478.0, 1490.0, 1484.0, 1482.0]
+    tips = _tracked(TrackingSpec(), speeds)
+    # frames 0-3 fill the validity window, 4-8 fill the pool (5 valid frames): each placed with its own speed
+    assert [t.valid for t in tips] == [False] * 4 + [True] * 8
+    assert [t.sound_speed_m_s for t in tips[:9]] == speeds[:9]
+    # then the median of the valid tips' own speeds so far: the 1600 outlier does not move it
+    assert tips[9].sound_speed_m_s == 1482.0
+    assert tips[11].sound_speed_m_s == float(np.median(speeds[4:11]))
+    # the tip detected at 1482 and placed with a pool of 1483 moves by the difference only
+    x, z = place_at_speed(0.01, 0.04, 1482.0, tips[11].sound_speed_m_s, XE)
+    assert (tips[11].lateral_m, tips[11].axial_m) == pytest.approx((x, z), abs=1e-9)
+    assert tips[11].axial_m == pytest.approx(0.04, abs=60e-6)
+
+
+def test_assumed_and_fixed_speeds_place_the_tip_there():
+    assumed = _tracked(TrackingSpec(sound_speed="assumed"), [1482.0] * 3)[-1]
+    fixed = _tracked(TrackingSpec(sound_speed=1500.0), [1482.0] * 3)[-1]
+    assert assumed.sound_speed_m_s == ASSUMED and fixed.sound_speed_m_s == 1500.0
+    expected = place_at_speed(0.01, 0.04, 1482.0, ASSUMED, XE)
+    assert (assumed.lateral_m, assumed.axial_m) == pytest.approx(expected, abs=1e-9)
+    assert assumed.axial_m > 0.0405                        # 1540 reads the same times 1.5 mm deeper
+
+
+@pytest.mark.parametrize("header", [math.nan, 1200.0, 1900.0])
+def test_a_frame_with_an_impossible_header_speed_is_not_tracked(header):
+    frame = ChannelFrame(np.zeros((1024, 64), np.int16), GEOMETRY.fs_hz, header, GEOMETRY.pitch_m, 0.0, 7, 7, 0)
+    tracker = Tracker(_Fixed([Detection("source", 0.0, 0.04, 0.95, 0.8, 1482.0)]), TrackingSpec())
+    result = tracker.track(frame)
+    assert not result.tip.detected and result.detections == []
+    assert "header sound speed" in result.warning and "frame 7" in result.warning
+
+
+@pytest.mark.parametrize(("value", "ok"), [(1480, True), ("estimate", True), ("assumed", True), (1299.0, False),
+                                           (1801, False), ("auto", False), (True, False)])
+def test_tracking_sound_speed_is_validated(tmp_path, value, ok):
+    data = yaml.safe_load(PROTOCOL.read_text())
+    data["tracking"]["sound_speed"] = value
+    path = tmp_path / "p.yaml"
+    path.write_text(yaml.safe_dump(data))
+    if ok:
+        assert load_protocol(path).tracking.sound_speed == value
+    else:
+        with pytest.raises(ConfigError, match=r"tracking\.sound_speed"):
+            load_protocol(path)
+
+
+def test_a_protocol_speed_out_of_range_exits_2_before_anything_connects(tmp_path, monkeypatch):
+    import hil.session
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("devices were built for bad input")
+
+    monkeypatch.setattr(hil.session, "build_devices", refuse)
+    data = yaml.safe_load(PROTOCOL.read_text())
+    data["tracking"]["sound_speed"] = 1200
+    path = tmp_path / "p.yaml"
+    path.write_text(yaml.safe_dump(data))
+    result = CliRunner().invoke(app, ["run", str(path)])
+    assert result.exit_code == 2
+    assert "tracking.sound_speed" in result.output and "1300-1800" in result.output
