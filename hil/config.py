@@ -8,40 +8,33 @@ limit must never be silently ignored on a rig with a class 4 laser.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, Field, ValidationError, model_validator
 
-from drivers.geometry import RigidTransform
+# The sim's settings (the rig file's `sim` section) live below hil and sim_backends; re-exported here.
+from sim_backends.settings import ArtifactSpec as ArtifactSpec
+from sim_backends.settings import ClutterSpec as ClutterSpec
+from sim_backends.settings import FloatRange as FloatRange
+from sim_backends.settings import FrameDropFault as FrameDropFault
+from sim_backends.settings import IntRange as IntRange
+from sim_backends.settings import LaserFaultFault as LaserFaultFault
+from sim_backends.settings import LaserSerialTimeoutFault as LaserSerialTimeoutFault
+from sim_backends.settings import PoseConfig as PoseConfig
+from sim_backends.settings import RobotPoseStallFault as RobotPoseStallFault
+from sim_backends.settings import RobotProtectiveStopFault as RobotProtectiveStopFault
+from sim_backends.settings import ScannerCorruptFrameFault as ScannerCorruptFrameFault
+from sim_backends.settings import ScannerDisconnectFault as ScannerDisconnectFault
+from sim_backends.settings import SimFault as SimFault
+from sim_backends.settings import SimSettings as SimSettings
+from sim_backends.settings import StrictModel as _Model
+from sim_backends.settings import Vec3 as Vec3
+from sim_backends.settings import check_ordered as _ordered
 
 
 class ConfigError(Exception):
     """A protocol, rig or calibration file is unusable; the message names the file and the field."""
-
-
-class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-def _ordered(name: str, lo: float, hi: float) -> None:
-    if lo > hi:
-        raise ValueError(f"{name}: the first value ({lo}) must not exceed the second ({hi})")
-
-
-Vec3 = tuple[float, float, float]
-FloatRange = tuple[float, float]
-IntRange = tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=0)]]
-
-
-class PoseConfig(_Model):
-    """A pose as the lab writes it: millimetres and extrinsic x-y-z Euler angles in degrees."""
-
-    translation_mm: Vec3
-    rotation_deg: Vec3 = (0.0, 0.0, 0.0)
-
-    def transform(self) -> RigidTransform:
-        return RigidTransform.from_mm_deg(self.translation_mm, self.rotation_deg)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -166,101 +159,6 @@ class LaserLimits(_Model):
     def _check(self) -> LaserLimits:
         _ordered("wavelength_nm", *self.wavelength_nm)
         _ordered("prf_hz", *self.prf_hz)
-        return self
-
-
-class ArtifactSpec(_Model):
-    count: IntRange = (0, 1)
-    amplitude: FloatRange = (0.01, 0.5)
-    bright_fraction: float = Field(0.05, ge=0, le=1)
-    bright_amplitude: FloatRange = (0.77, 1.05)
-
-    @model_validator(mode="after")
-    def _check(self) -> ArtifactSpec:
-        _ordered("count", *self.count)
-        _ordered("amplitude", *self.amplitude)
-        _ordered("bright_amplitude", *self.bright_amplitude)
-        return self
-
-
-class ClutterSpec(_Model):
-    count: IntRange = (0, 0)
-    amplitude: FloatRange = (0.05, 0.3)
-    depth_above_tip_mm: FloatRange = (2.0, 15.0)
-
-    @model_validator(mode="after")
-    def _check(self) -> ClutterSpec:
-        _ordered("count", *self.count)
-        _ordered("amplitude", *self.amplitude)
-        _ordered("depth_above_tip_mm", *self.depth_above_tip_mm)
-        return self
-
-
-class _Fault(_Model):
-    at_s: float = Field(..., ge=0, description="seconds after the run's first pulse")
-
-
-class ScannerDisconnectFault(_Fault):
-    kind: Literal["scanner_disconnect"]
-    duration_s: float = Field(1.0, gt=0, le=600)
-
-
-class ScannerCorruptFrameFault(_Fault):
-    kind: Literal["scanner_corrupt_frame"]
-    corruption: Literal["bad_magic", "wrong_length", "truncated"] = "bad_magic"
-
-
-class FrameDropFault(_Fault):
-    kind: Literal["frame_drop"]
-    count: int = Field(1, ge=1, le=100_000)
-
-
-class LaserSerialTimeoutFault(_Fault):
-    kind: Literal["laser_serial_timeout"]
-
-
-class LaserFaultFault(_Fault):
-    kind: Literal["laser_fault"]
-    interlock: bool = Field(False, description="an open interlock rather than a reported error")
-    code: int = 42
-    text: str = "simulated laser error"
-
-
-class RobotProtectiveStopFault(_Fault):
-    kind: Literal["robot_protective_stop"]
-
-
-class RobotPoseStallFault(_Fault):
-    kind: Literal["robot_pose_stall"]
-    duration_s: float = Field(0.2, gt=0, le=600)
-
-
-SimFault = Annotated[
-    ScannerDisconnectFault | ScannerCorruptFrameFault | FrameDropFault | LaserSerialTimeoutFault
-    | LaserFaultFault | RobotProtectiveStopFault | RobotPoseStallFault,
-    Field(discriminator="kind"),
-]
-
-
-class SimSettings(_Model):
-    """The simulated world's truth, which the orchestrator never reads directly."""
-
-    seed: int = Field(0, ge=0)
-    sound_speed_m_s: float = Field(1540.0, ge=1300, le=1800)
-    channel_snr_db: FloatRange = (-5.0, 2.0)
-    tip_diameter_mm: float = Field(1.5, gt=0, le=5)
-    tip_amplitude: FloatRange = (0.9, 1.1)
-    reflection_artifacts: ArtifactSpec = ArtifactSpec()
-    clutter: ClutterSpec = ClutterSpec()
-    probe_pose_in_base: PoseConfig
-    scanner_lag_ms: float = Field(0.0, ge=-1000, le=1000, description="scanner clock behind the robot clock")
-    robot_start_mm: Vec3 | None = Field(None, description="tool tip at power-on, in base")
-    faults: list[SimFault] = Field(default_factory=list, description="faults to inject, by kind")
-
-    @model_validator(mode="after")
-    def _check(self) -> SimSettings:
-        _ordered("channel_snr_db", *self.channel_snr_db)
-        _ordered("tip_amplitude", *self.tip_amplitude)
         return self
 
 

@@ -47,7 +47,12 @@ def build_devices(rig: Rig, protocol: Protocol, realtime: bool = False, seed: in
     if rig.kind == "sim":
         from sim_backends.rig import build_sim_devices
 
-        sim = build_sim_devices(rig, protocol, realtime=realtime, seed=seed)
+        assert rig.sim is not None  # guaranteed by the rig model
+        sim = build_sim_devices(
+            rig.sim, tool_rotation_deg=rig.tool_rotation_deg,
+            nominal_probe_mm=rig.nominal_probe_pose_in_base.translation_mm, prf_hz=protocol.laser.prf_hz,
+            scanner_grace_s=protocol.watchdog.scanner_grace_s,
+            serial_trigger=rig.trigger is None or rig.trigger.kind == "serial_box", realtime=realtime, seed=seed)
         return RigDevices(sim.clock, sim.robot, sim.laser, sim.trigger, sim.scanner, scanner_lag_ns,
                           sim.truth_in_probe, sim.world, sim.closers)
     return _build_real(rig, protocol, scanner_lag_ns)

@@ -12,7 +12,11 @@ import math
 from collections.abc import Callable, Sequence
 
 from drivers.interfaces import LaserPulse
-from hil.config import (
+from sim_backends.clock import SimClock
+from sim_backends.laser import SimOpotekLaser
+from sim_backends.robot import SimRobot
+from sim_backends.scanner import SimVantageServer
+from sim_backends.settings import (
     FrameDropFault,
     LaserFaultFault,
     LaserSerialTimeoutFault,
@@ -22,10 +26,6 @@ from hil.config import (
     ScannerDisconnectFault,
     SimFault,
 )
-from sim_backends.clock import SimClock
-from sim_backends.laser import SimOpotekLaser
-from sim_backends.robot import SimRobot
-from sim_backends.scanner import SimVantageServer
 
 
 class FaultInjector:

@@ -16,12 +16,12 @@ from drivers.interfaces import ChannelFrame, DeviceTimeout, PulseTrigger, Scanne
 from drivers.laser.opotek import OpotekLaser
 from drivers.laser.trigger import SerialTriggerBox
 from drivers.scanner.vantage import VantageScanner
-from hil.config import Protocol, Rig
 from sim_backends.clock import SimClock
 from sim_backends.faults import FaultInjector
 from sim_backends.laser import SimOpotekLaser, SimTriggerBox
 from sim_backends.robot import SimRobot
 from sim_backends.scanner import SimVantageServer
+from sim_backends.settings import SimSettings, Vec3
 from sim_backends.world import SimWorld
 
 
@@ -43,23 +43,28 @@ class SimDevices:
         return self.world.truth_in_probe(t_ns)
 
 
-def build_sim_devices(rig: Rig, protocol: Protocol, realtime: bool = False, seed: int | None = None) -> SimDevices:
-    assert rig.sim is not None  # guaranteed by the rig model
-    settings = rig.sim
+def build_sim_devices(settings: SimSettings, *, tool_rotation_deg: Vec3, nominal_probe_mm: Vec3, prf_hz: float,
+                      scanner_grace_s: float, serial_trigger: bool = True, realtime: bool = False,
+                      seed: int | None = None) -> SimDevices:
+    """The simulated rig of a rig file's `sim` section, given what it needs of the rest of the rig and protocol.
+
+    `nominal_probe_mm` is where the robot starts when the settings name no start;
+    `serial_trigger` is whether the rig has a pulse-counter box (else frames are stamped by the scanner).
+    """
     seed = settings.seed if seed is None else seed
     clock = SimClock(realtime=realtime)
-    rotvec = rotation_vector_from_rotation(rotation_from_euler_xyz_deg(rig.tool_rotation_deg))
-    start_mm = settings.robot_start_mm or rig.nominal_probe_pose_in_base.translation_mm
+    rotvec = rotation_vector_from_rotation(rotation_from_euler_xyz_deg(tool_rotation_deg))
+    start_mm = settings.robot_start_mm or nominal_probe_mm
     robot = SimRobot(clock, [v / 1000.0 for v in start_mm], rotvec)
     world = SimWorld(settings, robot, seed)
     server = SimVantageServer(world.render_frame)
     server.start()
-    laser_device = SimOpotekLaser(clock, prf_hz=protocol.laser.prf_hz, seed=seed)
+    laser_device = SimOpotekLaser(clock, prf_hz=prf_hz, seed=seed)
     laser_device.start()
     closers: list[Callable[[], None]] = [server.stop, laser_device.stop]
     trigger_device: SimTriggerBox | None = None
     trigger: PulseTrigger | None = None
-    if rig.trigger is None or rig.trigger.kind == "serial_box":
+    if serial_trigger:
         trigger_device = SimTriggerBox(clock)
         trigger_device.start()
         closers.append(trigger_device.stop)
@@ -68,10 +73,10 @@ def build_sim_devices(rig: Rig, protocol: Protocol, realtime: bool = False, seed
     laser_device.add_pulse_listener(lambda pulse: server.on_pulse(pulse.pulse_id, pulse.t_ns))
     laser = OpotekLaser(laser_device.port)
     host, port = server.address
-    client = VantageScanner(host, port, reconnect_grace_s=protocol.watchdog.scanner_grace_s)
+    client = VantageScanner(host, port, reconnect_grace_s=scanner_grace_s)
     scanner = SimPacedScanner(client, server)
     clock.add_settle_hook(server.settle)
-    injector = FaultInjector(settings.faults, clock, laser_device, robot, server, protocol.laser.prf_hz)
+    injector = FaultInjector(settings.faults, clock, laser_device, robot, server, prf_hz)
     return SimDevices(clock, world, robot, laser, trigger, scanner, laser_device, trigger_device, server, injector,
                       closers)
 

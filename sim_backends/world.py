@@ -12,9 +12,9 @@ from __future__ import annotations
 import numpy as np
 
 from drivers.interfaces import ChannelFrame
-from hil.config import SimSettings
 from sim_backends.acoustics import Absorber, ProbeGeometry, Sphere, random_reflection, render_frame
 from sim_backends.robot import SimRobot
+from sim_backends.settings import SimSettings
 
 
 class SimWorld:
