@@ -52,7 +52,8 @@ def main() -> None:
     detector = make_detector(name, a.protocol.parent, protocol.tracking.precision)
     selection, min_score = protocol.tracking.selection, protocol.tracking.validity.min_score
     geometry = ProbeGeometry()
-    c = rig.sim.sound_speed_m_s
+    c = rig.sim.sound_speed_m_s                 # the medium's, for rendering
+    c_header = rig.sim.assumed_sound_speed_m_s  # what the frames say, as the simulated Vantage stamps them
     centre = np.asarray(protocol.sweep.centre_mm, dtype=np.float64) / 1000.0
     half_m = protocol.sweep.length_mm / 2000.0
     positions = np.random.default_rng([a.seed, 0]).uniform(-half_m, half_m, a.frames)
@@ -75,7 +76,7 @@ def main() -> None:
         for k, (truth, bright) in enumerate(zip(truths, brights, strict=True)):
             i = start + k
             bright_frames += bright is not None
-            frame = ChannelFrame(data[k], geometry.fs_hz, c, geometry.pitch_m, 0.0, i, i, 0)
+            frame = ChannelFrame(data[k], geometry.fs_hz, c_header, geometry.pitch_m, 0.0, i, i, 0)
             tip = select_tip(detector.detect(frame), selection)
             if tip is None:
                 lost.append((i, "no source", truth[0], math.nan, bright))

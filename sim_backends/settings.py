@@ -118,8 +118,13 @@ class SimSettings(StrictModel):
     """The simulated world's truth, which the orchestrator never reads directly."""
 
     seed: int = Field(0, ge=0)
-    sound_speed_m_s: float = Field(1540.0, ge=1300, le=1800)
-    channel_snr_db: FloatRange = (-5.0, 2.0)
+    sound_speed_m_s: float = Field(1540.0, ge=1300, le=1800, description="the medium's speed of sound: only the "
+                                   "world's renderer reads it")
+    assumed_sound_speed_m_s: float = Field(1540.0, ge=1300, le=1800, description="the speed the simulated Vantage "
+                                           "sequence assumes, stamped in every frame header (a real rig does not "
+                                           "know the medium's)")
+    channel_snr_db: FloatRange | None = Field((-5.0, 2.0), description="drawn per frame: noise scaled to the "
+                                              "frame's signal (k-Wave's addNoise); null: none")
     tip_diameter_mm: float = Field(1.5, gt=0, le=5)
     tip_amplitude: FloatRange = (0.9, 1.1)
     reflection_artifacts: ArtifactSpec = ArtifactSpec()
@@ -131,6 +136,7 @@ class SimSettings(StrictModel):
 
     @model_validator(mode="after")
     def _check(self) -> SimSettings:
-        check_ordered("channel_snr_db", *self.channel_snr_db)
+        if self.channel_snr_db is not None:
+            check_ordered("channel_snr_db", *self.channel_snr_db)
         check_ordered("tip_amplitude", *self.tip_amplitude)
         return self

@@ -33,7 +33,7 @@ class SimWorld:
         x, y, z = self._base_to_probe.apply(self.robot.position_at(t_ns))
         return (float(x), float(y), float(z))
 
-    def scene(self, pulse_id: int, t_ns: int) -> tuple[list[Absorber], float]:
+    def scene(self, pulse_id: int, t_ns: int) -> tuple[list[Absorber], float | None]:
         """The absorbers lit by pulse `pulse_id`, and that frame's channel SNR (dB)."""
         rng = np.random.default_rng([self.seed, pulse_id, 1])
         return scene_around_tip(self.settings, self.truth_in_probe(t_ns), rng)
@@ -45,14 +45,14 @@ class SimWorld:
                                np.random.default_rng([self.seed, pulse_id, 2]))
         self.frames_rendered += 1
         return ChannelFrame(
-            samples=samples, fs_hz=g.fs_hz, sound_speed_m_s=self.settings.sound_speed_m_s,
+            samples=samples, fs_hz=g.fs_hz, sound_speed_m_s=self.settings.assumed_sound_speed_m_s,
             element_pitch_m=g.pitch_m, t0_s=0.0, frame_counter=0, pulse_id=pulse_id,
             t_ns=t_ns - self.scanner_lag_ns,
         )
 
 
 def scene_around_tip(settings: SimSettings, tip_in_probe_m: tuple[float, float, float],
-                     rng: np.random.Generator) -> tuple[list[Absorber], float]:
+                     rng: np.random.Generator) -> tuple[list[Absorber], float | None]:
     """The tip at a probe-frame position, the rig's reflection artifacts and clutter around it, an SNR.
 
     What `SimWorld.scene` draws for each pulse; apart so that frames of the rig's world can be
@@ -74,5 +74,5 @@ def scene_around_tip(settings: SimSettings, tip_in_probe_m: tuple[float, float, 
             x + float(rng.uniform(-5e-3, 5e-3)), max(z - above_m, 3e-3), s.tip_diameter_mm / 1000.0,
             float(rng.uniform(*clutter.amplitude)), elevation_m=y, kind="clutter",
         ))
-    snr_db = float(rng.uniform(*s.channel_snr_db))
+    snr_db = float(rng.uniform(*s.channel_snr_db)) if s.channel_snr_db is not None else None
     return absorbers, snr_db
