@@ -47,20 +47,24 @@ import itertools
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
 from scipy.special import ndtri
 
+from sim_backends.electronics import Electronics, add_electronics
+
 __all__ = [
     "Absorber",
+    "Electronics",
     "ProbeGeometry",
     "ReflectionArtifact",
     "Scene",
     "Sphere",
     "bench_render",
+    "path_sound_speed_m_s",
     "random_reflection",
     "random_scene",
     "render_frame",
@@ -148,14 +152,14 @@ class ProbeGeometry:
 
 @dataclass(frozen=True)
 class Sphere:
-    """A uniformly heated sphere: the tool tip (`source`) or a weak absorber (`clutter`)."""
+    """A uniformly heated sphere: the tool tip (`source`), a weak absorber (`clutter`, `holder`), or an image."""
 
     lateral_m: float
     axial_m: float
     diameter_m: float = 1.5e-3
     amplitude: float = 1.0
     elevation_m: float = 0.0
-    kind: Literal["source", "clutter"] = "source"
+    kind: Literal["source", "clutter", "holder", "image"] = "source"   # image: a mirror image across a reflector
 
     def __post_init__(self) -> None:
         if not self.diameter_m > 0:
@@ -225,12 +229,41 @@ Absorber = Sphere | ReflectionArtifact
 
 @dataclass(frozen=True)
 class Scene:
-    """Everything one frame depends on besides the probe and the random stream."""
+    """Everything one frame depends on besides the probe and the random stream.
+
+    `layers` lie between the probe face and the medium, each (thickness_m, sound_speed_m_s) from
+    the face down; the medium (`sound_speed_m_s`) fills the rest. `element_delay_s` (an aberration
+    screen) is added to every arrival on each element; `element_gain` scales each element's
+    received signal (sensitivity spread, 0 for a dead element). Both are (n_elements,) or None.
+    """
 
     absorbers: tuple[Absorber, ...]
     sound_speed_m_s: float = 1540.0
     snr_db: float | None = None        # None: noiseless (apart from the probe's noise floor)
     t0_s: float = 0.0
+    layers: tuple[tuple[float, float], ...] = ()
+    element_delay_s: npt.NDArray[np.float64] | None = field(default=None, compare=False)
+    element_gain: npt.NDArray[np.float64] | None = field(default=None, compare=False)
+    amplitude_scale: float = 1.0        # every absorber's amplitude times this (a pulse's energy)
+
+
+def path_sound_speed_m_s(axial_m: float, sound_speed_m_s: float, layers: Sequence[tuple[float, float]]) -> float:
+    """The mean speed along a straight ray from the probe face to depth `axial_m` through `layers`.
+
+    With layers parallel to the face, a straight ray from any element to a point at depth z spends
+    the same fraction of its length in each layer (the layer's share of 0..z), so its time of
+    flight is its length over this one speed, per element: the straight-ray model (no refraction).
+    """
+    z = abs(axial_m)
+    if not layers or z <= 0:
+        return sound_speed_m_s
+    slowness_s, top = 0.0, 0.0
+    for thickness_m, c in layers:
+        inside = min(max(z - top, 0.0), thickness_m)
+        slowness_s += inside / c
+        top += thickness_m
+    slowness_s += max(z - top, 0.0) / sound_speed_m_s
+    return z / slowness_s
 
 
 # ---------------------------------------------------------------------------------------------
@@ -307,24 +340,26 @@ def _template_table(
 def _absorber_rows(scenes: Sequence[Scene]) -> tuple[npt.NDArray[np.float64], list[int]]:
     """One row per absorber, ordered by its slot within its scene, and where each slot starts.
 
-    Columns: frame, lateral, elevation, axial, shift, diameter, amplitude, c, t0. Ordering by slot
+    Columns: frame, lateral, elevation, axial, shift, diameter, amplitude, c, t0, c along the path
+    from the probe face (the medium's c without layers). Ordering by slot
     makes each slot a contiguous block in which no two absorbers share a frame, so the scatter-add
     into the frame buffer never sees a duplicate index.
     """
     by_slot: list[list[tuple[float, ...]]] = []
     for f, scene in enumerate(scenes):
-        c, t0 = scene.sound_speed_m_s, scene.t0_s
+        c, t0, layers, scale = scene.sound_speed_m_s, scene.t0_s, scene.layers, scene.amplitude_scale
         for slot, a in enumerate(scene.absorbers):
             shift = a.shift_m if isinstance(a, ReflectionArtifact) else 0.0
             if slot == len(by_slot):
                 by_slot.append([])
+            c_path = path_sound_speed_m_s(a.axial_m, c, layers) if layers else c
             by_slot[slot].append(
-                (f, a.lateral_m, a.elevation_m, a.axial_m, shift, a.diameter_m, a.amplitude, c, t0)
+                (f, a.lateral_m, a.elevation_m, a.axial_m, shift, a.diameter_m, a.amplitude * scale, c, t0, c_path)
             )
     bounds = [0]
     for rows in by_slot:
         bounds.append(bounds[-1] + len(rows))
-    data = np.array([r for rows in by_slot for r in rows], dtype=np.float64).reshape(-1, 9)
+    data = np.array([r for rows in by_slot for r in rows], dtype=np.float64).reshape(-1, 10)
     return data, bounds
 
 
@@ -337,7 +372,7 @@ def _render_signal_into(geometry: ProbeGeometry, scenes: Sequence[Scene], buf: F
     data, bounds = _absorber_rows(scenes)
     if data.shape[0] == 0:
         return
-    lat, elev, axial, shift, diam, amp, c, t0 = (data[:, k : k + 1] for k in range(1, 9))
+    lat, elev, axial, shift, diam, amp, c, t0, c_path = (data[:, k : k + 1] for k in range(1, 10))
     n_ch, n_rows = geometry.n_elements, buf.shape[1]
     xe = geometry.element_lateral_m[None, :]
     fs, f0 = geometry.fs_hz, geometry.centre_frequency_hz
@@ -345,7 +380,12 @@ def _render_signal_into(geometry: ProbeGeometry, scenes: Sequence[Scene], buf: F
     dx = xe - lat
     rho = np.sqrt(dx * dx + axial * axial)                           # in the lateral-axial plane
     dist = np.sqrt(rho * rho + elev * elev)
-    arrival = ((dist + shift) / c - t0) * fs                         # samples, centre of the absorber
+    arrival = (dist / c_path + shift / c - t0) * fs                  # samples, centre of the absorber
+    frame_of = data[:, 0].astype(np.int64)
+    delays = [s.element_delay_s for s in scenes]
+    if any(d is not None for d in delays):
+        table_s = np.array([np.zeros(n_ch) if d is None else d for d in delays], dtype=np.float64)
+        arrival += table_s[frame_of] * fs
     rho = np.maximum(rho, 1e-9)
     cos_t = np.maximum(axial / rho, 0.0)                             # obliquity; nothing from behind
     directivity = np.sinc(geometry.element_width_m * f0 / c * (dx / rho)) * cos_t
@@ -353,6 +393,9 @@ def _render_signal_into(geometry: ProbeGeometry, scenes: Sequence[Scene], buf: F
     elevation = np.exp(-0.5 * np.square(elev / sigma_y))
     spreading = geometry.reference_distance_m / np.maximum(dist, 1e-6)
     gain = ((amp * geometry.adc_counts_per_unit) * elevation) * directivity * spreading
+    gains = [s.element_gain for s in scenes]
+    if any(g is not None for g in gains):
+        gain *= np.array([np.ones(n_ch) if g is None else g for g in gains], dtype=np.float64)[frame_of]
 
     durations = np.maximum(np.rint(diam[:, 0] / c[:, 0] * 1e9), 1).astype(np.int64).tolist()
     keys = tuple(sorted(set(durations)))
@@ -374,7 +417,7 @@ def _render_signal_into(geometry: ProbeGeometry, scenes: Sequence[Scene], buf: F
     fine += tpl_base[:, None, None]
     values = table.reshape(-1)[fine]
     values *= gain.astype(np.float32)[:, :, None]
-    row0 = (data[:, 0].astype(np.int64) * n_rows + pad) * n_ch
+    row0 = (frame_of * n_rows + pad) * n_ch
     flat_idx = n * n_ch
     flat_idx += (row0[:, None] + np.arange(n_ch))[:, :, None]
 
@@ -414,11 +457,13 @@ def render_frames(
     scenes: Sequence[Scene],
     rng: np.random.Generator,
     out: npt.NDArray[np.int16] | None = None,
+    electronics: Electronics | None = None,
 ) -> npt.NDArray[np.int16]:
     """Channel data of many scenes, int16 (frames, samples, channels), for datasets.
 
     Draws the noise in scene order, frame by frame, so the result equals rendering each scene
     with `render_frame` from the same generator: a dataset is reproducible whatever the batching.
+    `electronics` adds the receive chain's floor and pickup after the signal's noise.
     """
     n_frames = len(scenes)
     shape = (n_frames, geometry.n_samples, geometry.n_elements)
@@ -433,6 +478,8 @@ def render_frames(
         _render_signal_into(geometry, chunk, buf)
         frames = buf[:, pad : pad + geometry.n_samples]
         _add_noise(geometry, frames, [s.snr_db for s in chunk], rng)
+        if electronics is not None and electronics.active:
+            add_electronics(frames, geometry.fs_hz, electronics, rng)
         _quantise_into(geometry, frames, out[lo : lo + len(chunk)])
     return out
 

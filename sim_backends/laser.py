@@ -14,6 +14,7 @@ from __future__ import annotations
 import errno
 import fcntl
 import logging
+import math
 import os
 import select
 import threading
@@ -195,6 +196,7 @@ class SimOpotekLaser(_PtyDevice):
         dialect: Dialect | None = None,
         energy_mj: float = 12.0,
         seed: int = 0,
+        energy_factor: Callable[[int], float] | None = None,
     ) -> None:
         super().__init__("sim-opotek-laser")
         if prf_hz <= 0:
@@ -205,6 +207,9 @@ class SimOpotekLaser(_PtyDevice):
         self.period_ns = round(1e9 / prf_hz)
         self.nominal_energy_mj = energy_mj
         self._rng = np.random.default_rng(seed)
+        # the world's draw of each pulse's energy (sim.laser_energy_sd), so the reported energy is the
+        # one the signal was scaled by; without it, a 2 % spread of its own that shapes nothing
+        self._energy_factor = energy_factor
         self._lock = threading.Lock()
         self._state = LaserState.STANDBY
         self._wavelength_nm = 750.0
@@ -303,7 +308,10 @@ class SimOpotekLaser(_PtyDevice):
             if self._state is not LaserState.EMITTING:
                 return
             self._pulse_id += 1
-            energy_mj = float(self.nominal_energy_mj * (1.0 + 0.02 * self._rng.standard_normal()))
+            if self._energy_factor is not None:
+                energy_mj = float(self.nominal_energy_mj * self._energy_factor(self._pulse_id))
+            else:
+                energy_mj = float(self.nominal_energy_mj * (1.0 + 0.02 * self._rng.standard_normal()))
             self._last_energy_mj = energy_mj
             pulse = LaserPulse(self._pulse_id, t_ns, energy_mj)
             listeners = list(self._listeners)
@@ -406,12 +414,14 @@ class SimOpotekLaser(_PtyDevice):
 
 class SimTriggerBox(_PtyDevice):
     """The trigger box: a line per pulse on its own microsecond clock, which runs `box_offset_us`
-    ahead of the host's, so the driver's offset measurement has something to find."""
+    ahead of the host's, so the driver's offset measurement has something to find. With
+    `report_energy` it is a box with an energy monitor: each line also carries the pulse's energy (uJ)."""
 
-    def __init__(self, clock: SimClock, box_offset_us: int = 123456) -> None:
+    def __init__(self, clock: SimClock, box_offset_us: int = 123456, report_energy: bool = False) -> None:
         super().__init__("sim-trigger-box")
         self._clock = clock
         self.box_offset_us = box_offset_us
+        self.report_energy = report_energy
         self.pulses_sent = 0
 
     def box_time_us(self, t_ns: int) -> int:
@@ -420,7 +430,8 @@ class SimTriggerBox(_PtyDevice):
     def on_pulse(self, pulse: LaserPulse) -> None:
         """A laser pulse listener: report the pulse as the box saw it."""
         self.pulses_sent += 1
-        self._write(f"P {pulse.pulse_id} {self.box_time_us(pulse.t_ns)}\r\n".encode("ascii"))
+        energy = f" {round(pulse.energy_mj * 1000)}" if self.report_energy and math.isfinite(pulse.energy_mj) else ""
+        self._write(f"P {pulse.pulse_id} {self.box_time_us(pulse.t_ns)}{energy}\r\n".encode("ascii"))
 
     def inject_line(self, raw: bytes) -> None:
         """Send raw bytes as they are, for tests of the driver's tolerance of a noisy line."""

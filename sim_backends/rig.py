@@ -19,7 +19,7 @@ from drivers.scanner.vantage import VantageScanner
 from sim_backends.clock import SimClock
 from sim_backends.faults import FaultInjector
 from sim_backends.laser import SimOpotekLaser, SimTriggerBox
-from sim_backends.robot import SimRobot
+from sim_backends.robot import MotionErrors, SimRobot
 from sim_backends.scanner import SimVantageServer
 from sim_backends.settings import SimSettings, Vec3
 from sim_backends.world import SimWorld
@@ -55,17 +55,22 @@ def build_sim_devices(settings: SimSettings, *, tool_rotation_deg: Vec3, nominal
     clock = SimClock(realtime=realtime)
     rotvec = rotation_vector_from_rotation(rotation_from_euler_xyz_deg(tool_rotation_deg))
     start_mm = settings.robot_start_mm or nominal_probe_mm
-    robot = SimRobot(clock, [v / 1000.0 for v in start_mm], rotvec)
+    e = settings.robot_errors
+    errors = MotionErrors(e.repeatability_mm / 1000.0, e.path_error_mm / 1000.0, int(round(e.pose_lag_ms * 1e6)),
+                          (e.tcp_offset_error_mm[0] / 1000.0, e.tcp_offset_error_mm[1] / 1000.0,
+                           e.tcp_offset_error_mm[2] / 1000.0), seed)
+    robot = SimRobot(clock, [v / 1000.0 for v in start_mm], rotvec, errors)
     world = SimWorld(settings, robot, seed)
     server = SimVantageServer(world.render_frame)
     server.start()
-    laser_device = SimOpotekLaser(clock, prf_hz=prf_hz, seed=seed)
+    laser_device = SimOpotekLaser(clock, prf_hz=prf_hz, seed=seed, energy_factor=(
+        world.energy_factor if settings.laser_energy_sd > 0 else None))
     laser_device.start()
     closers: list[Callable[[], None]] = [server.stop, laser_device.stop]
     trigger_device: SimTriggerBox | None = None
     trigger: PulseTrigger | None = None
     if serial_trigger:
-        trigger_device = SimTriggerBox(clock)
+        trigger_device = SimTriggerBox(clock, report_energy=settings.laser_energy_sd > 0)
         trigger_device.start()
         closers.append(trigger_device.stop)
         laser_device.add_pulse_listener(trigger_device.on_pulse)

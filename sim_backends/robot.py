@@ -1,8 +1,14 @@
 """A simulated UR5e: commanded linear moves integrated on the sim clock with trapezoidal profiles.
 
 The path is a known function of time once commanded, which is what keeps a simulated run
-deterministic: the world asks `position_at(t)` for the tip at each pulse, and the 500 Hz pose
-stream is sampled from the same function on the controller's 2 ms grid.
+deterministic: the world asks `true_position_at(t)` for the tip at each pulse, and the 500 Hz pose
+stream is sampled from the same path on the controller's 2 ms grid.
+
+With `MotionErrors` the real tip is not where the controller says: a slow wander within the
+arm's repeatability, a path-following error that grows with speed, a tool-centre-point offset the
+configured TCP does not know, and a reported pose that lags the real motion by a few ms. Each is a
+smooth function of time drawn once from the seed, so a run stays deterministic; none of it is
+visible to the orchestrator except through what the pose stream reports.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers.geometry import rotation_from_rotation_vector
 from drivers.interfaces import PathWaypoint, PoseSample, RobotFault, RobotState, TcpPose
 from drivers.motion import TrapezoidProfile
 from sim_backends.clock import SimClock
@@ -24,6 +31,38 @@ CONTROLLER_PERIOD_NS = 2_000_000  # the UR5e's 500 Hz control and RTDE period
 # configuration is generous; this keeps the sim honest about accelerations too).
 MAX_TOOL_SPEED_M_S = 1.0
 MAX_TOOL_ACCEL_M_S2 = 5.0
+
+
+@dataclass(frozen=True)
+class MotionErrors:
+    """How the real tool tip differs from the commanded and the reported one; zeros: not at all."""
+
+    repeatability_m: float = 0.0          # ISO 9283 repeatability, taken as 3 sigma of a slow wander
+    path_error_m: float = 0.0             # rms path-following error at PATH_ERROR_REFERENCE_M_S
+    pose_lag_ns: int = 0                  # the reported pose is the real one this long ago
+    tcp_offset_error_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # real tip - configured TCP, tool frame
+    seed: int = 0
+
+
+PATH_ERROR_REFERENCE_M_S = 0.010
+_WANDER_HZ = (0.02, 0.2)                  # the repeatability wander: slower than a sweep leg
+_PATH_ERROR_HZ = (0.5, 3.0)               # the path error: within the arm's servo bandwidth
+
+
+class _SmoothNoise:
+    """A smooth random 3-vector of time: three sinusoids per axis, total rms `rms_m`."""
+
+    def __init__(self, rng: np.random.Generator, rms_m: float, band_hz: tuple[float, float]):
+        self.freq_hz = rng.uniform(*band_hz, size=(3, 3))
+        self.phase = rng.uniform(0, 2 * math.pi, size=(3, 3))
+        # nine sinusoids of amplitude a: rms per axis sqrt(3 a^2 / 2), over three axes rms_m
+        self.amplitude_m = rms_m * math.sqrt(2.0 / 9.0)
+
+    def at(self, t_s: float) -> np.ndarray:
+        if self.amplitude_m == 0:
+            return np.zeros(3)
+        waves = np.sin(2 * math.pi * self.freq_hz * t_s + self.phase)
+        return np.asarray(self.amplitude_m * waves.sum(axis=1), dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -47,8 +86,13 @@ class _Segment:
 class SimRobot:
     """Implements `drivers.interfaces.Robot` on the virtual clock."""
 
-    def __init__(self, clock: SimClock, start_position_m: Sequence[float], rotvec: Sequence[float] = (math.pi, 0, 0)):
+    def __init__(self, clock: SimClock, start_position_m: Sequence[float], rotvec: Sequence[float] = (math.pi, 0, 0),
+                 errors: MotionErrors | None = None):
         self._clock = clock
+        self.errors = errors or MotionErrors()
+        rng = np.random.default_rng([self.errors.seed, 7])
+        self._wander = _SmoothNoise(rng, self.errors.repeatability_m / 3.0, _WANDER_HZ)
+        self._path_noise = _SmoothNoise(rng, self.errors.path_error_m, _PATH_ERROR_HZ)
         self._rest_m = np.asarray(start_position_m, dtype=np.float64)
         self._rotvec = tuple(float(v) for v in rotvec)
         self._segments: list[_Segment] = []
@@ -73,7 +117,7 @@ class SimRobot:
         self._tcp_offset = tcp_offset
 
     def tcp_pose(self) -> TcpPose:
-        return self._pose(self.position_at(self._clock.now_ns()))
+        return self._pose(self.reported_position_at(self._clock.now_ns()))
 
     def move_linear(self, pose: TcpPose, speed_m_s: float, accel_m_s2: float, asynchronous: bool = False) -> None:
         self.move_path([PathWaypoint(pose, speed_m_s, accel_m_s2, 0.0)], asynchronous)
@@ -143,7 +187,7 @@ class SimRobot:
         t = self._last_sample_ns + CONTROLLER_PERIOD_NS
         while t <= now:
             if t >= self._stall_until_ns:  # samples inside a stall never leave the controller
-                out.append(PoseSample(t, self._pose(self.position_at(t)), controller_time_s=t / 1e9))
+                out.append(PoseSample(t, self._pose(self.reported_position_at(t)), controller_time_s=t / 1e9))
             t += CONTROLLER_PERIOD_NS
         self._last_sample_ns = t - CONTROLLER_PERIOD_NS
         return out
@@ -153,6 +197,34 @@ class SimRobot:
         """The tool tip in `base` (m) at any instant of the commanded path."""
         with self._lock:
             return self._position_locked(t_ns)
+
+    def reported_position_at(self, t_ns: int) -> np.ndarray:
+        """What the controller reports at `t_ns`: the commanded path, `pose_lag_ns` ago."""
+        return self.position_at(t_ns - self.errors.pose_lag_ns)
+
+    def true_position_at(self, t_ns: int) -> np.ndarray:
+        """Where the real tool tip is at `t_ns` (m, `base`): the commanded path plus the arm's errors.
+
+        The world renders this; nothing the orchestrator reads is derived from it.
+        """
+        e = self.errors
+        here = self.position_at(t_ns)
+        if e == MotionErrors(seed=e.seed):
+            return here
+        t_s = t_ns / 1e9
+        offset = self._wander.at(t_s)
+        if e.path_error_m > 0:
+            step_ns = 1_000_000
+            speed = float(np.linalg.norm(self.position_at(t_ns + step_ns) - self.position_at(t_ns - step_ns))) / 2e-3
+            offset = offset + self._path_noise.at(t_s) * (speed / PATH_ERROR_REFERENCE_M_S)
+        if any(e.tcp_offset_error_m):
+            offset = offset + rotation_from_rotation_vector(self._rotvec) @ np.asarray(e.tcp_offset_error_m)
+        return np.asarray(here + offset, dtype=np.float64)
+
+    @property
+    def tool_rotation(self) -> np.ndarray:
+        """The tool's orientation in `base` (3 x 3), as last commanded."""
+        return rotation_from_rotation_vector(self._rotvec)
 
     def motion_end_ns(self) -> int:
         with self._lock:

@@ -114,6 +114,110 @@ SimFault = Annotated[
 ]
 
 
+# ------------------------------------------------------------------------------------------------
+# The bench's world effects (every one off by default, so the shipped rigs keep their figures)
+# ------------------------------------------------------------------------------------------------
+
+
+class LayerSpec(StrictModel):
+    """A layer parallel to the probe face, between the face and the medium (a lens, a tissue layer)."""
+
+    thickness_mm: float = Field(..., gt=0, le=200)
+    sound_speed_m_s: float = Field(..., ge=300, le=7000)
+
+
+class AberrationSpec(StrictModel):
+    """A phase screen at the probe face: an arrival-time error per element, fixed for the run.
+
+    Gaussian, spatially correlated along the array: `correlation_mm` is the full width at half
+    maximum of its autocorrelation (the convention of the chest-wall and test-screen literature).
+    With `drift_period_s` the screen turns slowly into another independent one and back, its rms
+    unchanged (a medium whose temperature moves).
+    """
+
+    rms_ns: float = Field(0.0, ge=0, le=1000)
+    correlation_mm: float = Field(2.5, gt=0, le=1000)
+    drift_period_s: float = Field(0.0, ge=0, description="0: no drift")
+
+
+class TipSpec(StrictModel):
+    """The tool's lit tip, extended along the tool axis from the geometric tip, proximally."""
+
+    length_mm: float = Field(0.0, ge=0, le=30, description="0: one sphere centred on the tip, as before")
+    diameter_mm: float | None = Field(None, gt=0, le=10, description="default: sim.tip_diameter_mm")
+    spheres: int = Field(3, ge=1, le=16, description="spheres the extended tip is rendered as, evenly along it")
+
+
+class HolderSpec(StrictModel):
+    """The holder around the tool (fibres, 3-D print): a weak absorber proximal along the tool axis."""
+
+    offset_mm: float = Field(5.0, gt=0, le=100, description="from the geometric tip, along the tool axis")
+    amplitude: FloatRange = Field((0.1, 0.2), description="peak relative to the tip's (same units as tip_amplitude)")
+    diameter_mm: float = Field(2.0, gt=0, le=20)
+
+    @model_validator(mode="after")
+    def _check(self) -> HolderSpec:
+        check_ordered("amplitude", *self.amplitude)
+        if self.amplitude[0] < 0:
+            raise ValueError("amplitude must not be negative")
+        return self
+
+
+class ToolSpec(StrictModel):
+    """The tool that rides on the robot: its tip's shape and its holder, both along the tool's own axis."""
+
+    tip: TipSpec = TipSpec()
+    holder: HolderSpec | None = None
+
+
+class ReflectorSpec(StrictModel):
+    """A plane of the scene (a beaker wall), in the true probe frame: each tool absorber gets a mirror
+    image across it, scaled by the pressure reflection coefficient; the image's longer distance is
+    the reflected path's, so its delay is the extra path."""
+
+    point_mm: Vec3 = Field(..., description="a point on the plane, probe frame (lateral, elevation, axial)")
+    normal: Vec3 = Field(..., description="the plane's normal (need not be unit length)")
+    coefficient: float = Field(..., ge=-1, le=1, description="pressure reflection coefficient")
+
+    @model_validator(mode="after")
+    def _check(self) -> ReflectorSpec:
+        if sum(v * v for v in self.normal) < 1e-12:
+            raise ValueError("normal must not be zero")
+        return self
+
+
+class ElementSpec(StrictModel):
+    """The array's elements: a sensitivity spread fixed for the run, and elements that receive nothing."""
+
+    gain_sd_db: float = Field(0.0, ge=0, le=20)
+    dead: list[Annotated[int, Field(ge=0, le=63)]] = Field(default_factory=list,
+                                                          description="element indices 0-63 (the P4-2v's 64)")
+
+    @model_validator(mode="after")
+    def _check(self) -> ElementSpec:
+        if len(set(self.dead)) != len(self.dead):
+            raise ValueError("dead: an element is listed twice")
+        return self
+
+
+class PickupSpec(StrictModel):
+    """The laser's Q-switch pickup: a common-mode burst on all channels at t = 0."""
+
+    amplitude_counts: float = Field(0.0, ge=0, le=32768, description="peak, ADC counts")
+    ring_us: float = Field(1.0, gt=0, le=50, description="1/e decay time of its ringing")
+    frequency_mhz: float = Field(2.7, gt=0, le=20)
+
+
+class RobotErrorSpec(StrictModel):
+    """Where the real tool tip is, against what the controller reports."""
+
+    repeatability_mm: float = Field(0.0, ge=0, le=5, description="ISO 9283 repeatability (taken as 3 sigma)")
+    path_error_mm: float = Field(0.0, ge=0, le=10,
+                                 description="rms path-following error at 10 mm/s (scales with speed)")
+    pose_lag_ms: float = Field(0.0, ge=0, le=100, description="reported pose behind the real motion")
+    tcp_offset_error_mm: Vec3 = Field((0.0, 0.0, 0.0), description="real tip minus the configured TCP, tool frame")
+
+
 class SimSettings(StrictModel):
     """The simulated world's truth, which the orchestrator never reads directly."""
 
@@ -133,10 +237,24 @@ class SimSettings(StrictModel):
     scanner_lag_ms: float = Field(0.0, ge=-1000, le=1000, description="scanner clock behind the robot clock")
     robot_start_mm: Vec3 | None = Field(None, description="tool tip at power-on, in base")
     faults: list[SimFault] = Field(default_factory=list, description="faults to inject, by kind")
+    layers: list[LayerSpec] = Field(default_factory=list, description="between the probe face and the medium")
+    aberration: AberrationSpec = AberrationSpec()
+    tool: ToolSpec | None = Field(None, description="the tip's shape and the holder; none: one sphere at the tip")
+    reflectors: list[ReflectorSpec] = Field(default_factory=list, description="planes of the scene, mirror images")
+    noise_floor_counts: float = Field(0.0, ge=0, le=8192, description="band-passed electronic noise, rms ADC counts")
+    noise_band_mhz: FloatRange = Field((1.7, 3.7), description="the receive band the floor is shaped by")
+    pickup: PickupSpec = PickupSpec()
+    elements: ElementSpec = ElementSpec()
+    laser_energy_sd: float = Field(0.0, ge=0, le=0.5, description="pulse-to-pulse energy spread, fraction rms; "
+                                   "the signal scales with each pulse's energy")
+    robot_errors: RobotErrorSpec = RobotErrorSpec()
 
     @model_validator(mode="after")
     def _check(self) -> SimSettings:
         if self.channel_snr_db is not None:
             check_ordered("channel_snr_db", *self.channel_snr_db)
         check_ordered("tip_amplitude", *self.tip_amplitude)
+        check_ordered("noise_band_mhz", *self.noise_band_mhz)
+        if self.noise_band_mhz[0] <= 0:
+            raise ValueError("noise_band_mhz must be positive")
         return self

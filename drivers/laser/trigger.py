@@ -1,6 +1,7 @@
 """An external trigger box that timestamps every Q-switch pulse, read over a serial port.
 
-The box prints `P <pulse_id> <t_us>` for each pulse on its own microsecond clock and answers
+The box prints `P <pulse_id> <t_us>` for each pulse on its own microsecond clock (a box with an
+energy monitor appends the pulse's energy, `P <pulse_id> <t_us> <energy_uj>`) and answers
 `SYNC?` with `T <t_us>`. The laser's serial port cannot say when a pulse left; the box can, so the
 pulse times the recording pairs with frames and poses come from here, moved onto the host clock
 with an offset measured at connect.
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import math
 import queue
 import threading
 import time
@@ -37,6 +39,7 @@ SYNC_REQUEST = b"SYNC?\r\n"
 class BoxPulse:
     pulse_id: int
     t_us: int
+    energy_uj: int | None = None
 
 
 @dataclass(frozen=True)
@@ -59,10 +62,11 @@ def parse_box_line(line: bytes) -> BoxPulse | BoxTime | None:
     except UnicodeDecodeError:
         return None
     parts = text.removesuffix("\r").split(" ")
-    if len(parts) == 3 and parts[0] == "P":
+    if len(parts) in (3, 4) and parts[0] == "P":
         pulse_id, t_us = _count(parts[1]), _count(parts[2])
-        if pulse_id is not None and t_us is not None:
-            return BoxPulse(pulse_id, t_us)
+        energy_uj = _count(parts[3]) if len(parts) == 4 else None
+        if pulse_id is not None and t_us is not None and (len(parts) == 3 or energy_uj is not None):
+            return BoxPulse(pulse_id, t_us, energy_uj)
     elif len(parts) == 2 and parts[0] == "T":
         t_us = _count(parts[1])
         if t_us is not None:
@@ -198,7 +202,8 @@ class SerialTriggerBox:
                     raise DeviceTimeout(f"trigger box on {self.port_name}: no pulse within {timeout_s} s")
                 self._pulses_ready.wait(remaining_s)
             pulse = self._pulses.popleft()
-        return LaserPulse(pulse.pulse_id, pulse.t_us * 1000 - offset_ns)
+        energy_mj = pulse.energy_uj / 1000.0 if pulse.energy_uj is not None else math.nan
+        return LaserPulse(pulse.pulse_id, pulse.t_us * 1000 - offset_ns, energy_mj)
 
     def _shutdown(self) -> None:
         self._stop.set()
