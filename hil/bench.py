@@ -1,6 +1,7 @@
 """`hil bench`: the speed figures the README reports, measured on this machine.
 
-- the forward model's frames per second (64 x 1024, one thread);
+- the forward model's frames per second (64 x 1024, one thread), on Table I scenes and as the
+  bench rig's world renders them with every effect on;
 - the detector's milliseconds per frame on rendered frames;
 - the whole simulated protocol in fast mode (wall time against experiment time), and optionally
   paced to the wall clock (frame rate held, frames dropped).
@@ -27,6 +28,33 @@ from hil.tracking.registry import make_detector
 from sim_backends.acoustics import ProbeGeometry, bench_render, random_scene, render_frames
 
 DEFAULT_RIG = Path(__file__).resolve().parents[1] / "protocols" / "sim_rig.yaml"
+BENCH_RIG = Path(__file__).resolve().parents[1] / "protocols" / "sim_rig_bench.yaml"
+
+
+def bench_world_render(rig_path: Path = BENCH_RIG, n_frames: int = 2000, seed: int = 0) -> float:
+    """Frames per second of a rig's whole world on this thread (the bench's: every effect on).
+
+    What the simulated Vantage does per pulse: the scene at the tip (tool, images, random
+    reflections), the screen, the elements, the pulse's energy, the floor and the pickup; the tip at
+    random places along the sweep, 40 mm deep.
+    """
+    from drivers.geometry import rotation_from_euler_xyz_deg, rotation_vector_from_rotation
+    from sim_backends.clock import SimClock
+    from sim_backends.robot import SimRobot
+    from sim_backends.world import SimWorld
+
+    rig = load_rig(rig_path)
+    assert rig.sim is not None, f"{rig_path}: not a simulated rig"
+    rotvec = rotation_vector_from_rotation(rotation_from_euler_xyz_deg(rig.tool_rotation_deg))
+    world = SimWorld(rig.sim, SimRobot(SimClock(), [0.0, 0.0, 0.0], rotvec), seed)
+    rng = np.random.default_rng(seed)
+    tips = [(float(rng.uniform(-19e-3, 19e-3)), 0.0, 40e-3) for _ in range(n_frames)]
+    for k in range(32):                                  # warm the template and noise tables
+        world.frame_at(tips[k % n_frames], k, k * 100_000_000)
+    t = time.perf_counter()
+    for k, tip in enumerate(tips):
+        world.frame_at(tip, k, k * 100_000_000)
+    return n_frames / (time.perf_counter() - t)
 
 
 def bench_detector(name: str, n_frames: int, seed: int = 0) -> dict[str, float]:
@@ -107,6 +135,7 @@ def run_benchmarks(n_frames: int, protocol_path: Path, realtime: bool = False, s
     figures: dict[str, Any] = {}
     figures["render_frames_per_s"] = round(bench_render(n_frames), 1)
     figures["render_batch_frames_per_s"] = round(bench_render(n_frames, batch=True), 1)
+    figures["render_bench_world_frames_per_s"] = round(bench_world_render(BENCH_RIG, n_frames), 1)
     figures["das_detect"] = {k: round(v, 3) for k, v in bench_detector("das", min(n_frames, 300)).items()}
     if inference:
         from hil.tracking.learned.detector import bench_inference
@@ -128,6 +157,8 @@ def run_benchmarks(n_frames: int, protocol_path: Path, realtime: bool = False, s
     table = Table(title="hil bench", show_header=False)
     table.add_row("forward model (64 x 1024, one thread)", f"{figures['render_frames_per_s']:.0f} frames/s")
     table.add_row("forward model, batched", f"{figures['render_batch_frames_per_s']:.0f} frames/s")
+    table.add_row("the bench's world, every effect on (sim_rig_bench.yaml, one thread)",
+                  f"{figures['render_bench_world_frames_per_s']:.0f} frames/s")
     das = figures["das_detect"]
     table.add_row("delay-and-sum detector", f"{das['median_ms']:.2f} ms/frame median, {das['p95_ms']:.2f} p95")
     for name, row in figures.get("inference", {}).items():

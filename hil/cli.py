@@ -318,11 +318,41 @@ def evaluate(
         "amplitude_aware,point_source,point_source_proximal,das,proximal"),
     precision: Annotated[Precision, typer.Option(help=PRECISION_HELP)] = "auto",
     json_out: Annotated[Path | None, typer.Option("--json", help="write the figures as JSON")] = None,
+    rig: Annotated[Path | None, typer.Option(
+        "--rig", help="frames of this simulated rig's world instead, the tip at random places in its workspace "
+        "(e.g. protocols/sim_rig_bench.yaml)")] = None,
 ) -> None:
     """Score detectors on a simulated test set: recall, artifact-as-tip rate, errors by aperture and SNR."""
+    if rig is not None:
+        _evaluate_rig(rig, data, frames, seed, detectors, json_out, precision)
+        return
     from hil.tracking.learned.commands import evaluate_command
 
     evaluate_command(data, frames, seed, detectors, json_out, console, _bad_input, precision)
+
+
+def _evaluate_rig(rig_path: Path, data: Path | None, frames: int, seed: int, detectors: str, json_out: Path | None,
+                  precision: str) -> None:
+    import json
+
+    from hil.tracking.learned.evaluate import evaluate_rig, print_rig_table
+
+    if data is not None:
+        raise _bad_input("--rig and --data: give one test set, not both")
+    try:
+        rig = load_rig(rig_path)
+    except ConfigError as exc:
+        raise _bad_input(str(exc)) from None
+    names = [d.strip() for d in detectors.split(",") if d.strip()]
+    if not names:
+        raise _bad_input("--detectors: no detector named")
+    try:
+        figures = evaluate_rig(names, rig, n_frames=frames, seed=seed, precision=precision, console=console)
+    except ValueError as exc:
+        raise _bad_input(f"{rig_path}: {exc}" if str(exc).startswith("--rig") else str(exc)) from None
+    print_rig_table(figures, console)
+    if json_out:
+        json_out.write_text(json.dumps(figures, indent=2) + "\n")
 
 
 # -- inspecting runs: hil view / hil report / hil replay (hil/rerun_log.py, hil/report.py, hil/replay.py) --

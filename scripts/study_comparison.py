@@ -1,12 +1,21 @@
 """The study's Section III comparison, in simulation: amplitude_aware against point_source + proximal.
 
-Runs the lateral sweep with each detector on the default sim rig (0-1 reflection artifacts per
-frame) and on the clutter rig (plus 1-2 weak absorbers above the tip), for the given seeds, and
-prints per rig and detector the rejection rate and the MAE against the simulator's truth, with
-the validity rule and without it (every frame with a detected tip), as a Markdown table. Takes
-about 15 s per run on this machine; not part of CI.
+Default: runs the lateral sweep with each detector on the default sim rig (0-1 reflection
+artifacts per frame) and on the clutter rig (plus 1-2 weak absorbers above the tip), for the given
+seeds, and prints per rig and detector the rejection rate and the MAE against the simulator's
+truth, with the validity rule and without it (every frame with a detected tip), as a Markdown
+table. Takes about 15 s per run on this machine; not part of CI.
 
     .venv/bin/python scripts/study_comparison.py --seeds 0 1 2 --out runs/comparison
+
+`--bench RIG` runs it as the study did, on the bench rig (`protocols/sim_rig_bench.yaml`):
+`hil calibrate --rig RIG` first, then each detector's sweep with that calibration for each seed,
+and prints the rejection and the MAE against the robot per axis, with and without the validity
+rule, beside the study's figures, and the ratio between the detectors. A calibration the protocol
+refuses (its residual over `max_calibration_residual_mm`) is reported, and the sweeps then run on
+the nominal probe pose.
+
+    .venv/bin/python scripts/study_comparison.py --bench protocols/sim_rig_bench.yaml --seeds 0 1 2
 """
 
 from __future__ import annotations
@@ -25,12 +34,61 @@ PROTOCOLS = {
 }
 
 
-def _run(protocol: str, rig: str, seed: int, out: Path) -> dict[str, object]:
-    hil = Path(sys.executable).with_name("hil")
-    subprocess.run([str(hil), "run", protocol, "--rig", rig, "--seed", str(seed), "--out", str(out), "--quiet"],
+# The study's Section III figures: rejection %, MAE against the robot axial / lateral mm (with validity)
+STUDY = {"amplitude_aware": (1.32, 0.42, 0.91), "point_source + proximal": (90.84, 4.42, 3.03)}
+
+
+def _hil() -> str:
+    return str(Path(sys.executable).with_name("hil"))
+
+
+def _run(protocol: str, rig: str, seed: int, out: Path, calibration: Path | None = None) -> dict[str, object]:
+    extra = ["--calibration", str(calibration)] if calibration is not None else []
+    subprocess.run([_hil(), "run", protocol, "--rig", rig, "--seed", str(seed), "--out", str(out), "--quiet", *extra],
                    check=True, stdout=subprocess.DEVNULL)
     report: dict[str, object] = json.loads((out / "report.json").read_text())
     return report
+
+
+def _mean(reports: list[dict[str, object]], key: str) -> float:
+    values = [float(r[key]) for r in reports if r.get(key) is not None]  # type: ignore[arg-type]
+    return statistics.fmean(values) if values else float("nan")
+
+
+def bench(rig: str, seeds: list[int], out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    cal = out / "calibration.json"
+    subprocess.run([_hil(), "calibrate", "--rig", rig, "--out", str(cal), "--seed", str(seeds[0])], check=True,
+                   stdout=subprocess.DEVNULL)
+    from hil.config import load_protocol
+
+    saved = json.loads(cal.read_text())
+    residual = float(saved["rms_residual_mm"])
+    limit = min(load_protocol(Path(p)).max_calibration_residual_mm for p in PROTOCOLS.values())
+    calibration: Path | None = cal
+    print(f"calibration {cal}: rms residual {residual:.3f} mm, lag {saved.get('lag_ms')} ms")
+    if residual > limit:
+        print(f"the protocols refuse it (residual over max_calibration_residual_mm {limit} mm): "
+              "the sweeps run on the nominal probe pose")
+        calibration = None
+    print("| detector | rejection (study) | MAE vs robot axial / lateral, validity (study) "
+          "| rejection, MAE axial / lateral without validity |")
+    print("|---|---|---|---|")
+    rows: dict[str, tuple[float, float, float]] = {}
+    for name, protocol in PROTOCOLS.items():
+        reports = [_run(protocol, rig, s, out / f"{Path(protocol).stem}-{s}", calibration) for s in seeds]
+        without = [r["without_validity"] for r in reports]  # type: ignore[misc]
+        rej, ax, lat = 100 * _mean(reports, "rejection_rate"), _mean(reports, "mae_axial_mm"), _mean(
+            reports, "mae_lateral_mm")
+        rows[name] = (rej, ax, lat)
+        st = STUDY[name]
+        print(f"| {name} | {rej:.2f} % ({st[0]} %) | {ax:.3f} / {lat:.3f} mm ({st[1]} / {st[2]} mm) | "
+              f"{100 * _mean(without, 'rejection_rate'):.2f} %, {_mean(without, 'mae_axial_mm'):.3f} / "
+              f"{_mean(without, 'mae_lateral_mm'):.3f} mm |", flush=True)
+    a, b = rows["point_source + proximal"], rows["amplitude_aware"]
+    sa, sb = STUDY["point_source + proximal"], STUDY["amplitude_aware"]
+    print(f"| ratio baseline / amplitude_aware | {a[0] / max(b[0], 1e-9):.1f} ({sa[0] / sb[0]:.1f}) | "
+          f"{a[1] / b[1]:.1f} / {a[2] / b[2]:.1f} ({sa[1] / sb[1]:.1f} / {sa[2] / sb[2]:.1f}) | |")
 
 
 def _cell(reports: list[dict[str, object]]) -> str:
@@ -46,7 +104,11 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--out", type=Path, default=Path("runs/comparison"))
+    p.add_argument("--bench", default=None, metavar="RIG", help="the study's comparison on this bench rig")
     a = p.parse_args()
+    if a.bench:
+        bench(a.bench, a.seeds, a.out)
+        return
     print("| rig | detector | with validity: rejection, truth MAE lateral / axial "
           "| without validity: rejection, truth MAE lateral / axial |")
     print("|---|---|---|---|")

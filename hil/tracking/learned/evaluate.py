@@ -29,7 +29,7 @@ from hil.tracking.registry import make_detector
 from hil.tracking.selection import select_tip
 from sim_backends.acoustics import ProbeGeometry
 
-__all__ = ["evaluate", "print_table"]
+__all__ = ["evaluate", "evaluate_rig", "print_rig_table", "print_table"]
 
 SNR_SPLIT_DB = -1.5
 
@@ -163,4 +163,89 @@ def print_table(figures: dict[str, Any], console: Console) -> None:
                 f"{ax['mean']:+.3f} / {ax['median_abs']:.3f} / {ax['p95_abs']:.3f}", str(lat["n"]),
                 f"{d['detect_ms_median']:.2f}" if first else "")
             first = False
+    console.print(table)
+
+
+def evaluate_rig(names: list[str], rig: Any, n_frames: int = 500, seed: int = 12345, match_mm: float = 2.0,
+                 min_score: float = 0.7, precision: str = "auto", console: Console | None = None) -> dict[str, Any]:
+    """Detectors on frames of a simulated rig's own world (`hil evaluate --rig`), one frame at a time.
+
+    The tool tip at random places in the true probe's image plane (lateral +-20 mm, 25-60 mm deep)
+    that lie inside the rig's workspace box; each frame is what the simulated Vantage would send
+    for a pulse with the tip there (every effect of the rig's `sim` section, the frame header's
+    assumed speed). Per detector: the selected tip's rate, how often its score passes the validity
+    threshold, how often it lies within `match_mm` of the holder or of a mirror image rather than
+    the tip, and its error against the geometric tip (the truth a run is scored against).
+    """
+    from drivers.geometry import rotation_from_euler_xyz_deg, rotation_vector_from_rotation
+    from sim_backends.clock import SimClock
+    from sim_backends.robot import SimRobot
+    from sim_backends.world import SimWorld
+
+    if rig.sim is None:
+        raise ValueError("--rig: not a simulated rig (no sim section)")
+    detectors = []
+    for name in names:
+        try:
+            detectors.append(make_detector(name, precision=precision))
+        except ConfigError as exc:
+            raise ValueError(f"--detectors: {exc}") from None
+    rotvec = rotation_vector_from_rotation(rotation_from_euler_xyz_deg(rig.tool_rotation_deg))
+    world = SimWorld(rig.sim, SimRobot(SimClock(), [0.0, 0.0, 0.0], rotvec), seed)
+    rng = np.random.default_rng([seed, 11])
+    tips: list[tuple[float, float, float]] = []
+    while len(tips) < n_frames:
+        tip = (float(rng.uniform(-20e-3, 20e-3)), 0.0, float(rng.uniform(25e-3, 60e-3)))
+        base_mm = 1e3 * world.probe_in_base.apply(np.asarray(tip))
+        if rig.workspace_box_mm.contains_mm(tuple(float(v) for v in base_mm)):
+            tips.append(tip)
+    frames = [world.frame_at(tip, k + 1, (k + 1) * 100_000_000) for k, tip in enumerate(tips)]
+    scenes = [world.scene_at(tip, k + 1)[0] for k, tip in enumerate(tips)]
+    spec = SelectionSpec()
+    figures: dict[str, Any] = {"rig": rig.name, "frames": n_frames, "seed": seed, "match_mm": match_mm,
+                               "detectors": {}}
+    for name, det in zip(names, detectors, strict=True):
+        found = valid = on_holder = on_image = 0
+        lat: list[float] = []
+        ax: list[float] = []
+        times: list[float] = []
+        for tip, frame, absorbers in zip(tips, frames, scenes, strict=True):
+            t = time.perf_counter()
+            sel = select_tip(det.detect(frame), spec)
+            times.append(time.perf_counter() - t)
+            if sel is None:
+                continue
+            found += 1
+            valid += sel.score > min_score
+            near = {kind: any(math.hypot(sel.lateral_m - a.lateral_m, sel.axial_m - a.axial_m) * 1e3 <= match_mm
+                              for a in absorbers if getattr(a, "kind", "") == kind) for kind in ("holder", "image")}
+            on_tip = math.hypot(sel.lateral_m - tip[0], sel.axial_m - tip[2]) * 1e3 <= 2 * match_mm
+            on_holder += near["holder"] and not on_tip
+            on_image += near["image"] and not on_tip
+            lat.append(1e3 * (sel.lateral_m - tip[0]))
+            ax.append(1e3 * (sel.axial_m - tip[2]))
+        figures["detectors"][name] = {
+            "tip_found_rate": round(found / n_frames, 4), "valid_rate": round(valid / n_frames, 4),
+            "holder_chosen_rate": round(on_holder / n_frames, 4), "image_chosen_rate": round(on_image / n_frames, 4),
+            "error_mm": {"lateral": _stats(lat), "axial": _stats(ax)},
+            "detect_ms_median": round(1e3 * float(np.median(times)), 3),
+        }
+        if console is not None:
+            console.print(f"evaluated {name} on {rig.name}")
+    return figures
+
+
+def print_rig_table(figures: dict[str, Any], console: Console) -> None:
+    table = Table(title=f"hil evaluate --rig: {figures['frames']} frames of {figures['rig']}'s world "
+                  f"(seed {figures['seed']}; errors against the geometric tip)")
+    for col in ("detector", "tip found", "score > 0.7", "holder as tip", "image as tip",
+                "lateral mean / med / p95 mm", "axial mean / med / p95 mm", "ms/frame"):
+        table.add_column(col)
+    for name, d in figures["detectors"].items():
+        lat, ax = d["error_mm"]["lateral"], d["error_mm"]["axial"]
+        table.add_row(name, f"{100 * d['tip_found_rate']:.1f} %", f"{100 * d['valid_rate']:.1f} %",
+                      f"{100 * d['holder_chosen_rate']:.1f} %", f"{100 * d['image_chosen_rate']:.1f} %",
+                      f"{lat['mean']:+.3f} / {lat['median_abs']:.3f} / {lat['p95_abs']:.3f}",
+                      f"{ax['mean']:+.3f} / {ax['median_abs']:.3f} / {ax['p95_abs']:.3f}",
+                      f"{d['detect_ms_median']:.2f}")
     console.print(table)
