@@ -2,90 +2,66 @@
 
 Rig and calibration files give poses as `translation_mm` and `rotation_deg`, extrinsic x-y-z
 Euler angles (rotate about the fixed x, then y, then z: R = Rz Ry Rx); the UR controller uses
-rotation vectors; ROS uses quaternions. All three convert through the 3x3 matrix here.
+rotation vectors; ROS uses quaternions (x, y, z, w). A transform keeps its rotation as a 3x3
+matrix, and every conversion goes through `scipy.spatial.transform.Rotation`, so the conventions
+are those of a library many others check rather than hand-written formulas.
 """
 
 from __future__ import annotations
 
-import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from scipy.spatial.transform import Rotation
 
 FloatArray = npt.NDArray[np.float64]
 
+EULER_SEQUENCE = "xyz"   # lower case: extrinsic (fixed axes), as the rig and calibration files give them
+
+
+def _matrix(rotation: Rotation) -> FloatArray:
+    return np.asarray(rotation.as_matrix(), dtype=np.float64)
+
+
+def _three(values: npt.ArrayLike) -> tuple[float, float, float]:
+    a, b, c = (float(v) for v in np.asarray(values, dtype=np.float64).reshape(3))
+    return (a, b, c)
+
 
 def rotation_from_euler_xyz_deg(rotation_deg: Sequence[float]) -> FloatArray:
-    rx, ry, rz = (math.radians(float(a)) for a in rotation_deg)
-    cx, sx, cy, sy, cz, sz = math.cos(rx), math.sin(rx), math.cos(ry), math.sin(ry), math.cos(rz), math.sin(rz)
-    r_x = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    r_y = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    r_z = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    return np.asarray(r_z @ r_y @ r_x, dtype=np.float64)
+    return _matrix(Rotation.from_euler(EULER_SEQUENCE, [float(a) for a in rotation_deg], degrees=True))
 
 
 def euler_xyz_deg_from_rotation(rotation: FloatArray) -> tuple[float, float, float]:
-    r = np.asarray(rotation, dtype=np.float64)
-    sy = -r[2, 0]
-    ry = math.asin(max(-1.0, min(1.0, sy)))
-    if abs(sy) < 1 - 1e-9:
-        rx = math.atan2(r[2, 1], r[2, 2])
-        rz = math.atan2(r[1, 0], r[0, 0])
-    else:  # gimbal lock: put everything in rz
-        rx = 0.0
-        rz = math.atan2(-r[0, 1], r[1, 1])
-    return (math.degrees(rx), math.degrees(ry), math.degrees(rz))
+    """Extrinsic x-y-z angles in degrees; at gimbal lock (y = ±90°) only x ± z is defined: z is 0, x carries it."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Gimbal lock detected")
+        angles = Rotation.from_matrix(np.asarray(rotation, dtype=np.float64)).as_euler(EULER_SEQUENCE, degrees=True)
+    return _three(angles)
 
 
 def rotation_from_rotation_vector(rotvec: Sequence[float]) -> FloatArray:
-    v = np.asarray(rotvec, dtype=np.float64)
-    angle = float(np.linalg.norm(v))
-    if angle < 1e-12:
-        return np.eye(3)
-    k = v / angle
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.asarray(np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * (kx @ kx), dtype=np.float64)
-
-
-def quaternion_xyzw_from_rotation(rotation: FloatArray) -> tuple[float, float, float, float]:
-    r = np.asarray(rotation, dtype=np.float64)
-    trace = r[0, 0] + r[1, 1] + r[2, 2]
-    if trace > 0:
-        s = 2.0 * math.sqrt(trace + 1.0)
-        w, x, y, z = 0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s
-    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
-        w, x, y, z = (r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s
-    elif r[1, 1] > r[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
-        w, x, y, z = (r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s
-    else:
-        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
-        w, x, y, z = (r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s
-    if w < 0:
-        x, y, z, w = -x, -y, -z, -w
-    return (float(x), float(y), float(z), float(w))
-
-
-def rotation_from_quaternion_xyzw(x: float, y: float, z: float, w: float) -> FloatArray:
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    x, y, z, w = x / n, y / n, z / n, w / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ], dtype=np.float64)
+    return _matrix(Rotation.from_rotvec(np.asarray(rotvec, dtype=np.float64)))
 
 
 def rotation_vector_from_rotation(rotation: FloatArray) -> tuple[float, float, float]:
-    x, y, z, w = quaternion_xyzw_from_rotation(rotation)
-    s = math.sqrt(x * x + y * y + z * z)
-    if s < 1e-12:
-        return (0.0, 0.0, 0.0)
-    angle = 2.0 * math.atan2(s, w)
-    return (x / s * angle, y / s * angle, z / s * angle)
+    """The axis times the angle (radians, 0..pi), as the UR controller takes a TCP orientation."""
+    return _three(Rotation.from_matrix(np.asarray(rotation, dtype=np.float64)).as_rotvec())
+
+
+def quaternion_xyzw_from_rotation(rotation: FloatArray) -> tuple[float, float, float, float]:
+    """The unit quaternion (x, y, z, w) with w >= 0, so the same rotation always gives the same four numbers."""
+    q = Rotation.from_matrix(np.asarray(rotation, dtype=np.float64)).as_quat(canonical=True)
+    x, y, z, w = (float(v) for v in np.asarray(q, dtype=np.float64))
+    return (x, y, z, w)
+
+
+def rotation_from_quaternion_xyzw(x: float, y: float, z: float, w: float) -> FloatArray:
+    """The rotation of a quaternion (x, y, z, w); it need not be of unit length."""
+    return _matrix(Rotation.from_quat([float(x), float(y), float(z), float(w)]))
 
 
 @dataclass(frozen=True)
