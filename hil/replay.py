@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -21,20 +20,10 @@ import yaml
 from drivers.interfaces import ChannelFrame, DeviceTimeout, ScannerError, ScannerStats
 from hil.checksums import sha256_file
 from hil.config import ConfigError, Protocol
+from hil.recording.reader import RecordedFrame, iter_decoded, iter_frames, message_count, read_metadata
 
 TRACKING_TOPICS = ("/detection/detections", "/tracking/tip")
 PREVIEW_TOPICS = ("/scanner/channel_preview", "/tracking/beamformed")
-
-
-def _stamp_ns(header: Any) -> int:
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
-
-
-@dataclass(frozen=True)
-class RecordedFrame:
-    frame: ChannelFrame
-    pulse_t_ns: int           # the recorded header stamp: the laser pulse time
-    log_time_ns: int          # when the host received the frame
 
 
 class RecordedScanner:
@@ -91,39 +80,10 @@ class RecordedScanner:
             yield self.last
 
     def _frames(self) -> Iterator[RecordedFrame]:
-        import numpy as np
-        from mcap.reader import make_reader
-        from mcap_ros2.decoder import DecoderFactory
-
-        pending_data: dict[int, tuple[Any, int]] = {}
-        pending_info: dict[int, Any] = {}
-        with self.path.open("rb") as f:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            for _schema, channel, message, msg in reader.iter_decoded_messages(
-                    topics=["/scanner/channel_data", "/scanner/frame_info"], log_time_order=True):
-                t = _stamp_ns(msg.header)
-                if channel.topic == "/scanner/channel_data":
-                    pending_data[t] = (msg, message.log_time)
-                else:
-                    pending_info[t] = msg
-                if t in pending_data and t in pending_info:
-                    image, log_time = pending_data.pop(t)
-                    info = pending_info.pop(t)
-                    if image.encoding != "16SC1":
-                        raise ScannerError(f"{self.path}: channel data encoded {image.encoding!r}, expected 16SC1")
-                    dtype = ">i2" if image.is_bigendian else "<i2"
-                    samples = np.frombuffer(bytes(image.data), dtype=dtype).reshape(image.height, image.width)
-                    frame = ChannelFrame(samples.astype(np.int16), float(info.fs_hz), float(info.sound_speed_m_s),
-                                         float(info.element_pitch_m), float(info.t0_s), int(info.frame_counter),
-                                         int(info.pulse_id), int(info.scanner_stamp_ns))
-                    yield RecordedFrame(frame, t, int(log_time))
-
-
-def read_metadata(mcap_path: Path) -> dict[str, dict[str, str]]:
-    from mcap.reader import make_reader
-
-    with Path(mcap_path).open("rb") as f:
-        return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+        try:
+            yield from iter_frames(self.path)
+        except ValueError as exc:        # a frame the scanner interface cannot carry
+            raise ScannerError(str(exc)) from exc
 
 
 def recorded_protocol(metadata: dict[str, dict[str, str]], source: Path) -> Protocol:
@@ -157,9 +117,6 @@ def replay_run(source: Path, out_dir: Path, detector: str | None = None,
     learned network's arithmetic; by default the one the run recorded (the recorded detector on
     another machine then computes as the run did), else the protocol's.
     """
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
-
     from hil.recording import messages as msg
     from hil.recording.schemas import TOPIC_TYPES
     from hil.recording.writer import Recorder
@@ -214,17 +171,13 @@ def replay_run(source: Path, out_dir: Path, detector: str | None = None,
         })
         # every recorded stream but the tracking (and the previews, which followed the old tracking)
         skip = set(TRACKING_TOPICS) | set(PREVIEW_TOPICS)
-        with source.open("rb") as f:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            topics = [t for t in TOPIC_TYPES if t not in skip]
-            for _schema, channel, message, decoded in reader.iter_decoded_messages(topics=topics,
-                                                                                  log_time_order=True):
-                recorder.write(channel.topic, _to_dict(decoded), message.log_time)
+        for m in iter_decoded(source, [t for t in TOPIC_TYPES if t not in skip]):
+            recorder.write(m.topic, _to_dict(m.message), m.log_time_ns)
         # the tracking, re-run frame by frame on the recorded frames
         tracker = Tracker(det, tracking)
         scanner = RecordedScanner(source)
         scanner.connect()
-        total = _count_frames(source)
+        total = message_count(source, "/scanner/channel_data")
         last_counter: int | None = None
         try:
             for k, rec in enumerate(scanner):
@@ -251,13 +204,3 @@ def replay_run(source: Path, out_dir: Path, detector: str | None = None,
     write_report(out_dir / "report.json", report)
     return report
 
-
-def _count_frames(path: Path) -> int:
-    from mcap.reader import make_reader
-
-    with path.open("rb") as f:
-        summary = make_reader(f).get_summary()
-    if summary is None or summary.statistics is None:
-        return 0
-    ids = [c.id for c in summary.channels.values() if c.topic == "/scanner/channel_data"]
-    return sum(summary.statistics.channel_message_counts.get(i, 0) for i in ids)

@@ -35,10 +35,7 @@ Entities (all on the `pulse_time` timeline, timestamps of the pulse or of the ro
 from __future__ import annotations
 
 import math
-import struct
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +47,7 @@ import rerun.blueprint as rrb
 from drivers.geometry import RigidTransform
 from drivers.interfaces import ChannelFrame
 from hil.recording.previews import BeamformedDisplay
+from hil.recording.reader import Recording, frame_of, read_recording
 
 TIMELINE = "pulse_time"
 APPLICATION_ID = "hil"
@@ -64,194 +62,6 @@ _COLORS = {
     "source": (40, 230, 90), "artifact": (250, 80, 60), "invalid": (250, 150, 40),
 }
 _LEVEL = {"info": rr.TextLogLevel.INFO, "warning": rr.TextLogLevel.WARN, "error": rr.TextLogLevel.ERROR}
-
-
-# ---------------------------------------------------------------------------------------------
-# Reading the MCAP
-# ---------------------------------------------------------------------------------------------
-
-
-@dataclass
-class _Frames:
-    t_ns: list[int] = field(default_factory=list)
-    data: list[bytes] = field(default_factory=list)
-    shape: tuple[int, int] = (0, 0)
-
-
-@dataclass
-class RecordingData:
-    """The streams the Rerun recording shows, read from one MCAP file."""
-
-    frames: _Frames
-    info: dict[int, Any]                       # pulse stamp -> FrameInfo message
-    detections: dict[int, list[Any]]           # pulse stamp -> its detections
-    tip_t_ns: npt.NDArray[np.int64]
-    tip: dict[str, Float]                      # detected, valid, lateral_m, axial_m, score, amplitude
-    tf_t_ns: npt.NDArray[np.int64]
-    tf_xyz_m: Float
-    probe_in_base: RigidTransform | None
-    truth_t_ns: npt.NDArray[np.int64]
-    truth_m: Float
-    events: list[tuple[int, str, str, str]]    # t, level, code, text
-
-
-def _stamp(header: Any) -> int:
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
-
-
-def _parse_tf(data: bytes) -> Iterator[tuple[int, str, str, tuple[float, ...]]]:
-    """A `tf2_msgs/TFMessage` straight from its CDR bytes: (stamp, parent, child, xyz + xyzw).
-
-    The generic decoder spends about 35 us on each 500 Hz message; this takes a few.
-    """
-    little = data[1] in (1, 3)
-    e = "<" if little else ">"
-    body = memoryview(data)[4:]
-    pos = 0
-
-    def align(n: int) -> None:
-        nonlocal pos
-        pos += (-pos) % n
-
-    def string() -> str:
-        nonlocal pos
-        align(4)
-        (n,) = struct.unpack_from(e + "I", body, pos)
-        pos += 4
-        text = bytes(body[pos:pos + max(n - 1, 0)]).decode()
-        pos += n
-        return text
-
-    (count,) = struct.unpack_from(e + "I", body, pos)
-    pos += 4
-    for _ in range(count):
-        align(4)
-        sec, nanosec = struct.unpack_from(e + "iI", body, pos)
-        pos += 8
-        parent = string()
-        child = string()
-        align(8)
-        values = struct.unpack_from(e + "7d", body, pos)
-        pos += 56
-        yield sec * 1_000_000_000 + nanosec, parent, child, values
-
-
-def _tool_tip_samples(raw: list[bytes]) -> tuple[npt.NDArray[np.int64], Float]:
-    """Stamps and positions of every base -> tool_tip transform in the /tf messages.
-
-    The robot's messages all share one layout (one transform, the same frame names), so they
-    are read as one array; any other message is parsed on its own.
-    """
-    t_out: list[npt.NDArray[np.int64]] = []
-    p_out: list[Float] = []
-    rest: list[bytes] = []
-    if raw:
-        first = raw[0]
-        layout = _single_layout(first)
-        same = [b for b in raw if len(b) == len(first)] if layout is not None else []
-        if layout is not None and same:
-            arr = np.frombuffer(b"".join(same), dtype=np.uint8).reshape(len(same), len(first))
-            fixed = np.r_[0:8, 16:layout]               # everything but the stamp and the values
-            ok = (arr[:, fixed] == arr[0, fixed]).all(axis=1)
-            good = arr[ok]
-            e = "<" if first[1] in (1, 3) else ">"
-            sec = good[:, 8:12].copy().view(e + "i4")[:, 0].astype(np.int64)
-            nsec = good[:, 12:16].copy().view(e + "u4")[:, 0].astype(np.int64)
-            t_out.append(sec * 1_000_000_000 + nsec)
-            p_out.append(good[:, layout:layout + 24].copy().view(e + "f8").astype(np.float64))
-            rest = [b for b, keep in zip(same, ok, strict=True) if not keep]
-            rest += [b for b in raw if len(b) != len(first)]
-        else:
-            rest = raw
-    pts: list[tuple[int, tuple[float, ...]]] = []
-    for b in rest:
-        pts += [(t, v[:3]) for t, parent, child, v in _parse_tf(b) if (parent, child) == ("base", "tool_tip")]
-    if pts:
-        t_out.append(np.asarray([p[0] for p in pts], dtype=np.int64))
-        p_out.append(np.asarray([p[1] for p in pts], dtype=np.float64))
-    if not t_out:
-        return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
-    return np.concatenate(t_out), np.concatenate(p_out).reshape(-1, 3)
-
-
-def _single_layout(data: bytes) -> int | None:
-    """Byte offset of the translation in a one-transform base -> tool_tip message, else None."""
-    try:
-        parsed = list(_parse_tf(data))
-    except (struct.error, UnicodeDecodeError, IndexError):
-        return None
-    if len(parsed) != 1 or parsed[0][1:3] != ("base", "tool_tip"):
-        return None
-    return len(data) - 56
-
-
-def read_recording(mcap_path: Path) -> RecordingData:
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
-
-    frames = _Frames()
-    info: dict[int, Any] = {}
-    detections: dict[int, list[Any]] = {}
-    tips: list[tuple[int, float, float, float, float, float, float]] = []
-    probe: RigidTransform | None = None
-    truth: list[tuple[int, float, float, float]] = []
-    events: list[tuple[int, str, str, str]] = []
-    tf_raw: list[bytes] = []
-    factory = DecoderFactory()
-    decoders: dict[int, Any] = {}
-    with Path(mcap_path).open("rb") as f:
-        reader = make_reader(f)
-        for schema, channel, message in reader.iter_messages(log_time_order=False):
-            topic = channel.topic
-            if topic == "/tf":
-                tf_raw.append(message.data)
-                continue
-            if topic == "/laser/pulse" or schema is None:
-                continue
-            decoder = decoders.get(channel.id)
-            if decoder is None:
-                decoder = factory.decoder_for(channel.message_encoding, schema)
-                if decoder is None:
-                    continue
-                decoders[channel.id] = decoder
-            msg = decoder(message.data)
-            if topic == "/scanner/channel_data":
-                frames.t_ns.append(_stamp(msg.header))
-                frames.data.append(bytes(msg.data))
-                frames.shape = (int(msg.height), int(msg.width))
-            elif topic == "/scanner/frame_info":
-                info[_stamp(msg.header)] = msg
-            elif topic == "/detection/detections":
-                detections[_stamp(msg.header)] = list(msg.detections)
-            elif topic == "/tracking/tip":
-                tips.append((_stamp(msg.header), float(msg.detected), float(msg.valid), float(msg.lateral_m),
-                             float(msg.axial_m), float(msg.score), float(msg.amplitude)))
-            elif topic == "/tf_static":
-                for tr in msg.transforms:
-                    if (tr.header.frame_id, tr.child_frame_id) == ("base", "probe"):
-                        v, q = tr.transform.translation, tr.transform.rotation
-                        probe = RigidTransform.from_ros(v, q)
-            elif topic == "/sim/truth":
-                truth.append((_stamp(msg.header), msg.point.x, msg.point.y, msg.point.z))
-            elif topic == "/events":
-                events.append((_stamp(msg.header), str(msg.level), str(msg.code), str(msg.text)))
-    tf_t, tf_xyz = _tool_tip_samples(tf_raw)
-    tips.sort()
-    tip_arr = np.asarray(tips, dtype=np.float64).reshape(-1, 7)
-    order = np.argsort(tf_t, kind="stable")
-    truth.sort()
-    return RecordingData(
-        frames=frames, info=info, detections=detections,
-        tip_t_ns=np.asarray([t[0] for t in tips], dtype=np.int64),
-        tip={k: tip_arr[:, i + 1] for i, k in
-             enumerate(("detected", "valid", "lateral_m", "axial_m", "score", "amplitude"))},
-        tf_t_ns=tf_t[order],
-        tf_xyz_m=tf_xyz[order],
-        probe_in_base=probe,
-        truth_t_ns=np.asarray([t[0] for t in truth], dtype=np.int64),
-        truth_m=np.asarray([t[1:] for t in truth], dtype=np.float64).reshape(-1, 3),
-        events=sorted(events),
-    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -359,11 +169,6 @@ def _placement(lateral_m: Float, axial_m: Float) -> rr.Transform3D:
                           scale=[dx, dz, 1.0])
 
 
-def _frame_of(samples: npt.NDArray[np.int16], info: Any) -> ChannelFrame:
-    return ChannelFrame(samples, float(info.fs_hz), float(info.sound_speed_m_s), float(info.element_pitch_m),
-                        float(info.t0_s), int(info.frame_counter), int(info.pulse_id), int(info.scanner_stamp_ns))
-
-
 def _times(t_ns: npt.ArrayLike) -> rr.TimeColumn:
     return rr.TimeColumn(TIMELINE, timestamp=np.asarray(t_ns, dtype=np.int64).astype("datetime64[ns]"))
 
@@ -388,13 +193,13 @@ def write_rrd(mcap_path: Path, rrd_path: Path | None = None, *, beamform: bool =
     """
     mcap_path = Path(mcap_path)
     rrd_path = Path(rrd_path) if rrd_path is not None else mcap_path.with_suffix(".rrd")
-    data = read_recording(mcap_path)
+    data = read_recording(mcap_path, channel_data=True, detections=True)
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=_recording_id(mcap_path), send_properties=False)
     rec.save(rrd_path, default_blueprint=blueprint(data.probe_in_base))
     try:
         rec.send_recording_name(mcap_path.parent.name or mcap_path.stem)
         _log_static(rec, data.probe_in_base)
-        n = len(data.frames.t_ns)
+        n = len(data.channel_data.t_ns) if data.channel_data is not None else 0
         stride = max(1, math.ceil(n / max_beamformed)) if max_beamformed and n else 1
         _send_frames(rec, data, beamform=beamform, stride=stride)
         _send_tracking(rec, data)
@@ -426,9 +231,9 @@ def _recording_id(mcap_path: Path) -> str:
     return hashlib.sha256(str(mcap_path.resolve()).encode()).hexdigest()[:32]
 
 
-def _send_frames(rec: rr.RecordingStream, data: RecordingData, beamform: bool, stride: int) -> None:
-    frames = data.frames
-    if not frames.t_ns:
+def _send_frames(rec: rr.RecordingStream, data: Recording, beamform: bool, stride: int) -> None:
+    frames = data.channel_data
+    if frames is None or not frames.t_ns:
         return
     height, width = frames.shape
     rec.log("channel_data/image", rr.Image.from_fields(
@@ -439,7 +244,7 @@ def _send_frames(rec: rr.RecordingStream, data: RecordingData, beamform: bool, s
     # every detection boxed, in the channel data's pixels
     centers, halves, labels, colors, lengths = [], [], [], [], []
     for t in frames.t_ns:
-        info, dets = data.info.get(t), data.detections.get(t, [])
+        info, dets = data.frame_info.get(t), data.detections.get(t, [])
         lengths.append(len(dets) if info is not None else 0)
         if info is None:
             continue
@@ -460,11 +265,11 @@ def _send_frames(rec: rr.RecordingStream, data: RecordingData, beamform: bool, s
     ax: Float | None = None
     for k in range(0, len(frames.t_ns), stride):
         t = frames.t_ns[k]
-        info = data.info.get(t)
+        info = data.frame_info.get(t)
         if info is None:
             continue
         samples = np.frombuffer(frames.data[k], dtype="<i2").reshape(height, width)
-        img, lat, ax = bf.image(_frame_of(samples, info))
+        img, lat, ax = bf.image(frame_of(samples, info))
         images.append(img.reshape(-1))
         t_img.append(t)
     if not images or lat is None or ax is None:
@@ -477,26 +282,19 @@ def _send_frames(rec: rr.RecordingStream, data: RecordingData, beamform: bool, s
     rec.send_columns("beamformed/image", indexes=[_times(t_img)], columns=rr.Image.columns(buffer=images))
 
 
-def _robot_in_probe(data: RecordingData, t_ns: npt.NDArray[np.int64]) -> Float:
-    from hil.scoring import nearest_index
-
-    if data.probe_in_base is None or len(data.tf_t_ns) < 2 or not len(t_ns):
-        return np.full((len(t_ns), 3), np.nan)
-    return data.probe_in_base.inverse().apply(data.tf_xyz_m[nearest_index(data.tf_t_ns, t_ns)])
-
-
-def _send_tracking(rec: rr.RecordingStream, data: RecordingData) -> None:
-    t, tip = data.tip_t_ns, data.tip
+def _send_tracking(rec: rr.RecordingStream, data: Recording) -> None:
+    tip = data.tips
+    t = tip.t_ns
     if not len(t):
         return
-    det, valid = tip["detected"] > 0.5, tip["valid"] > 0.5
-    lat_mm, ax_mm = tip["lateral_m"] * 1e3, tip["axial_m"] * 1e3
+    det, valid = tip.detected, tip.valid
+    lat_mm, ax_mm = tip.lateral_m * 1e3, tip.axial_m * 1e3
     _scalars(rec, "series/lateral/tracked", t[valid], lat_mm[valid])     # the tracked position: valid frames
     _scalars(rec, "series/axial/tracked", t[valid], ax_mm[valid])
-    _scalars(rec, "series/score", t, tip["score"])
-    _scalars(rec, "series/amplitude", t, tip["amplitude"])
-    _scalars(rec, "series/valid", t, tip["valid"])
-    robot = _robot_in_probe(data, t) * 1e3
+    _scalars(rec, "series/score", t, tip.score)
+    _scalars(rec, "series/amplitude", t, tip.amplitude)
+    _scalars(rec, "series/valid", t, valid.astype(np.float64))
+    robot = data.robot_tip_in_probe_m(t) * 1e3
     if valid.sum() >= 2 and np.isfinite(robot).all():
         p = np.stack([lat_mm[valid], ax_mm[valid]], axis=1)
         r = robot[valid][:, [0, 2]]
@@ -514,14 +312,14 @@ def _send_tracking(rec: rr.RecordingStream, data: RecordingData) -> None:
                                                  radii=np.full(int(finite.sum()), 0.5)))
     rec.log("beamformed/robot", rr.Points2D.from_fields(colors=[_COLORS["robot"]]), static=True)
     if len(data.truth_t_ns):
-        tm = data.truth_m * 1e3
+        tm = data.truth_in_probe_m * 1e3
         _scalars(rec, "series/lateral/truth", data.truth_t_ns, tm[:, 0])
         _scalars(rec, "series/axial/truth", data.truth_t_ns, tm[:, 2])
         rec.send_columns("beamformed/truth", indexes=[_times(data.truth_t_ns)],
                          columns=rr.Points2D.columns(positions=tm[:, [0, 2]], radii=np.full(len(tm), 0.4)))
         rec.log("beamformed/truth", rr.Points2D.from_fields(colors=[_COLORS["truth"]]), static=True)
     if data.probe_in_base is not None and det.any():
-        in_probe = np.stack([tip["lateral_m"][det], np.zeros(int(det.sum())), tip["axial_m"][det]], axis=1)
+        in_probe = np.stack([tip.lateral_m[det], np.zeros(int(det.sum())), tip.axial_m[det]], axis=1)
         in_base = data.probe_in_base.apply(in_probe)
         rec.send_columns("world/tracked_tip", indexes=[_times(t[det])],
                          columns=rr.Points3D.columns(positions=in_base, colors=colors,
@@ -531,8 +329,8 @@ def _send_tracking(rec: rr.RecordingStream, data: RecordingData) -> None:
             rec.log("world/tracked_path", rr.Points3D(vb, colors=[_COLORS["tracked"]], radii=[0.0004]), static=True)
 
 
-def _send_robot(rec: rr.RecordingStream, data: RecordingData) -> None:
-    t, xyz = data.tf_t_ns, data.tf_xyz_m
+def _send_robot(rec: rr.RecordingStream, data: Recording) -> None:
+    t, xyz = data.tool_tip_t_ns, data.tool_tip_in_base_m
     if not len(t):
         return
     rec.send_columns("world/robot_tip", indexes=[_times(t)],
@@ -545,13 +343,13 @@ def _send_robot(rec: rr.RecordingStream, data: RecordingData) -> None:
         _scalars(rec, "series/axial/robot", t, in_probe[:, 2])
 
 
-def _send_events(rec: rr.RecordingStream, data: RecordingData) -> None:
+def _send_events(rec: rr.RecordingStream, data: Recording) -> None:
     if not data.events:
         return
-    t = [e[0] for e in data.events]
+    t = [e.t_ns for e in data.events]
     rec.send_columns("events", indexes=[_times(t)], columns=rr.TextLog.columns(
-        text=[f"{code}: {text}" for _, _, code, text in data.events],
-        level=[str(_LEVEL.get(level, rr.TextLogLevel.INFO)) for _, level, _, _ in data.events]))
+        text=[f"{e.code}: {e.text}" for e in data.events],
+        level=[str(_LEVEL.get(e.level, rr.TextLogLevel.INFO)) for e in data.events]))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -9,112 +9,32 @@ error against `/sim/truth` is reported too, without removing the mean.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
-from mcap_ros2.reader import read_ros2_messages
 
-from drivers.geometry import RigidTransform
+from hil.recording.reader import Recording, nearest_index, read_recording
 
-FloatArray = npt.NDArray[np.float64]
+__all__ = ["read_run", "score_recording", "score_run", "write_report"]
 
 
-def _stamp_ns(header: Any) -> int:
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
-
-
-@dataclass
-class RecordedRun:
-    """The series a score needs, read back from one MCAP file."""
-
-    tf_t_ns: npt.NDArray[np.int64]
-    tip_in_base_m: FloatArray
-    probe_in_base: RigidTransform
-    tip_t_ns: npt.NDArray[np.int64]
-    tip_detected: npt.NDArray[np.bool_]
-    tip_valid: npt.NDArray[np.bool_]
-    tip_lateral_axial_m: FloatArray
-    tip_score: FloatArray
-    detector: str
-    truth_t_ns: npt.NDArray[np.int64]
-    truth_probe_m: FloatArray
-    n_frames: int
-    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
-
-
-def read_run(path: Path) -> RecordedRun:
-    tf_t: list[int] = []
-    tf_p: list[tuple[float, float, float]] = []
-    probe: RigidTransform | None = None
-    tips: list[tuple[int, bool, bool, float, float, float, str]] = []
-    truth: list[tuple[int, float, float, float]] = []
-    n_frames = 0
-    topics = ["/tf", "/tf_static", "/tracking/tip", "/sim/truth", "/scanner/frame_info"]
-    for m in read_ros2_messages(str(path), topics=topics):
-        topic, msg = m.channel.topic, m.ros_msg
-        if topic == "/tf":
-            for tr in msg.transforms:
-                if (tr.header.frame_id, tr.child_frame_id) == ("base", "tool_tip"):
-                    v = tr.transform.translation
-                    tf_t.append(_stamp_ns(tr.header))
-                    tf_p.append((v.x, v.y, v.z))
-        elif topic == "/tf_static":
-            for tr in msg.transforms:
-                if (tr.header.frame_id, tr.child_frame_id) == ("base", "probe"):
-                    v, q = tr.transform.translation, tr.transform.rotation
-                    probe = RigidTransform.from_ros(v, q)
-        elif topic == "/tracking/tip":
-            tips.append((_stamp_ns(msg.header), bool(msg.detected), bool(msg.valid), float(msg.lateral_m),
-                         float(msg.axial_m), float(msg.score), str(msg.detector)))
-        elif topic == "/sim/truth":
-            truth.append((_stamp_ns(msg.header), msg.point.x, msg.point.y, msg.point.z))
-        elif topic == "/scanner/frame_info":
-            n_frames += 1
-    if probe is None:
+def read_run(path: Path) -> Recording:
+    """The recording's series a score needs; ValueError when it has no calibration to score against."""
+    run = read_recording(path)
+    if run.probe_in_base is None:
         raise ValueError(f"{path}: no base -> probe transform on /tf_static")
-    order = np.argsort(np.asarray(tf_t, dtype=np.int64), kind="stable")
-    tips.sort(key=lambda x: x[0])
-    truth.sort(key=lambda x: x[0])
-    return RecordedRun(
-        tf_t_ns=np.asarray(tf_t, dtype=np.int64)[order],
-        tip_in_base_m=np.asarray(tf_p, dtype=np.float64).reshape(-1, 3)[order],
-        probe_in_base=probe,
-        tip_t_ns=np.asarray([t[0] for t in tips], dtype=np.int64),
-        tip_detected=np.asarray([t[1] for t in tips], dtype=bool),
-        tip_valid=np.asarray([t[2] for t in tips], dtype=bool),
-        tip_lateral_axial_m=np.asarray([(t[3], t[4]) for t in tips], dtype=np.float64).reshape(-1, 2),
-        tip_score=np.asarray([t[5] for t in tips], dtype=np.float64),
-        detector=tips[0][6] if tips else "",
-        truth_t_ns=np.asarray([t[0] for t in truth], dtype=np.int64),
-        truth_probe_m=np.asarray([t[1:] for t in truth], dtype=np.float64).reshape(-1, 3),
-        n_frames=n_frames,
-    )
+    return run
 
 
-
-def nearest_index(t_ref: npt.NDArray[np.int64], t: npt.NDArray[np.int64]) -> npt.NDArray[np.intp]:
-    """Index into sorted `t_ref` of the sample nearest each of `t`."""
-    i = np.clip(np.searchsorted(t_ref, t), 1, len(t_ref) - 1)
-    left_closer = (t - t_ref[i - 1]) <= (t_ref[i] - t)
-    return np.where(left_closer, i - 1, i)
-
-
-def robot_tip_in_probe_m(run: RecordedRun, t_ns: npt.NDArray[np.int64]) -> FloatArray:
-    """The robot's tool tip in `probe` at the `/tf` sample nearest each time."""
-    idx = nearest_index(run.tf_t_ns, t_ns)
-    return run.probe_in_base.inverse().apply(run.tip_in_base_m[idx])
-
-
-def score_run(run: RecordedRun, use_validity: bool = True) -> dict[str, Any]:
+def score_run(run: Recording, use_validity: bool = True) -> dict[str, Any]:
     """The study's figures; `use_validity=False` scores every detected frame instead."""
-    n = len(run.tip_t_ns)
-    keep = run.tip_valid if use_validity else run.tip_detected
-    span_s = (run.tip_t_ns[-1] - run.tip_t_ns[0]) / 1e9 if n > 1 else 0.0
+    tips = run.tips
+    n = len(tips)
+    keep = tips.valid if use_validity else tips.detected
+    span_s = (tips.t_ns[-1] - tips.t_ns[0]) / 1e9 if n > 1 else 0.0
     out: dict[str, Any] = {
-        "detector": run.detector,
+        "detector": tips.detector,
         "n_frames": int(run.n_frames),
         "n_tip_estimates": int(n),
         "n_valid": int(keep.sum()),
@@ -122,15 +42,15 @@ def score_run(run: RecordedRun, use_validity: bool = True) -> dict[str, Any]:
         "frame_rate_hz": round((n - 1) / span_s, 3) if span_s > 0 else 0.0,
     }
     if keep.sum() >= 2:
-        t = run.tip_t_ns[keep]
-        p = run.tip_lateral_axial_m[keep] * 1e3
-        r = robot_tip_in_probe_m(run, t)[:, [0, 2]] * 1e3
+        t = tips.t_ns[keep]
+        p = tips.lateral_axial_m[keep] * 1e3
+        r = run.robot_tip_in_probe_m(t)[:, [0, 2]] * 1e3
         err = np.abs((p - p.mean(0)) - (r - r.mean(0)))
         out["mae_lateral_mm"], out["mae_axial_mm"] = (round(float(e), 4) for e in err.mean(0))
         out["sd_lateral_mm"], out["sd_axial_mm"] = (round(float(e), 4) for e in err.std(0))
         if len(run.truth_t_ns):
             k = nearest_index(run.truth_t_ns, t) if len(run.truth_t_ns) > 1 else np.zeros(len(t), dtype=np.intp)
-            terr = np.abs(p - run.truth_probe_m[k][:, [0, 2]] * 1e3)
+            terr = np.abs(p - run.truth_in_probe_m[k][:, [0, 2]] * 1e3)
             out["truth_mae_lateral_mm"], out["truth_mae_axial_mm"] = (round(float(e), 4) for e in terr.mean(0))
             out["truth_p95_lateral_mm"], out["truth_p95_axial_mm"] = (
                 round(float(e), 4) for e in np.percentile(terr, 95, axis=0)

@@ -7,6 +7,7 @@ and the .rrd with rerun's own chunk reader and `rerun rrd verify`.
 from __future__ import annotations
 
 import os
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -14,7 +15,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from PIL import Image
 from typer.testing import CliRunner
 
 from hil.cli import app
@@ -130,8 +130,51 @@ def test_report_writes_markdown_and_figures(run, tmp_path):
     assert len(pngs) == 6
     for png in pngs:
         assert f"]({png.name})" in text
-        with Image.open(png) as img:
-            assert img.width >= 800 and img.height >= 250
+        width, height = _png_size(png)
+        assert width == 1100 and height in (300, 600), png.name
+
+
+def _png_size(path: Path) -> tuple[int, int]:
+    data = path.read_bytes()[:24]
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR", path
+    return struct.unpack(">II", data[16:24])
+
+
+def test_report_figures_draw_what_the_recording_holds(run):
+    from hil.report import displacement_figure, error_figure, run_series, score_validity_figure
+    from hil.scoring import read_run, score_run
+
+    recording = read_run(run.out_dir / "recording.mcap")
+    s = run_series(recording)
+    valid = s.valid
+    assert 5 < valid.sum() < len(valid)
+    fig = displacement_figure(s)
+    assert [(ax.get_xlabel(), ax.get_ylabel()) for ax in fig.axes] == [("time (s)", "lateral (mm)"),
+                                                                       ("time (s)", "axial (mm)")]
+    for i, ax in enumerate(fig.axes):
+        lines = {line.get_label(): line for line in ax.get_lines()}
+        assert set(lines) == {"tracked", "robot"}
+        tracked_y = lines["tracked"].get_ydata()
+        assert len(tracked_y) == valid.sum()                    # valid frames only
+        assert np.allclose(tracked_y, s.tracked_mm[valid, i] - s.tracked_mm[valid, i].mean())
+        assert len(lines["robot"].get_ydata()) == len(valid)
+        assert ax.get_legend() is not None
+    fig = error_figure(s)
+    over_time, lateral_hist, axial_hist = fig.axes
+    assert over_time.get_ylabel() == "error (mm)"
+    assert [line.get_label() for line in over_time.get_lines()] == ["lateral", "axial"]
+    score = score_run(recording)
+    for ax, axis in ((lateral_hist, "lateral"), (axial_hist, "axial")):
+        assert (ax.get_xlabel(), ax.get_ylabel()) == (f"{axis} error (mm)", "frames")
+        label = ax.get_legend().get_texts()[0].get_text()
+        mae, sd = (float(v) for v in label.removeprefix("MAE ").split(" mm")[0].split(" ± "))
+        assert (mae, sd) == pytest.approx((score[f"mae_{axis}_mm"], score[f"sd_{axis}_mm"]), abs=0.00051)
+        drawn = sum(p.get_height() for p in ax.patches)
+        assert 0.9 * valid.sum() <= drawn <= valid.sum()
+    fig = score_validity_figure(s)
+    (ax,) = fig.axes
+    assert ax.get_ylabel() == "score, valid (0..1)" and ax.get_ylim() == (-0.05, 1.1)
+    assert [line.get_label() for line in ax.get_lines()] == ["score"]
 
 
 def test_report_and_replay_refuse_bad_input(tmp_path):
