@@ -17,12 +17,13 @@ from typing import Any
 
 from rich.console import Console
 
-from calibration.procedure import CalibrationProcedure, CalibrationResult, CalibrationSpec, preflight_calibration
+from calibration.pattern import CalibrationResult, CalibrationSpec
 from calibration.spatial import pose_difference
 from drivers.geometry import RigidTransform
 from hil import __version__
 from hil.acquisition import RunContext, RunStats
 from hil.calibration_file import nominal_calibration
+from hil.calibration_procedure import CalibrationProcedure, preflight_calibration
 from hil.config import ConfigError, Protocol, Rig
 from hil.plan import PreflightError
 from hil.progress import progress_bar

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from calibration.pattern import CalibrationSpec, find_image_plane, predict_offset
 from calibration.spatial import (
     DegeneratePointSet,
     ElevationFitError,
@@ -166,6 +167,34 @@ def test_lag_needs_motion():
         estimate_lag((t * 1e9).astype(np.int64), np.zeros_like(t), (t * 1e9).astype(np.int64), np.zeros_like(t))
     with pytest.raises(LagEstimationError, match="at least 10"):
         estimate_lag([0, 1], [0.0, 1.0], [0, 1], [0.0, 1.0])
+
+
+# -- the elevation search, on a synthetic beam profile -------------------------------------------
+
+
+@pytest.mark.parametrize("plane_mm", [-11.0, -0.4, 2.3, 9.0])
+def test_elevation_search_widens_towards_the_peak_and_finds_the_plane(plane_mm):
+    spec = CalibrationSpec()
+    visited: list[float] = []
+
+    def profile(offsets_m, n_frames):
+        visited.extend(offsets_m.tolist())
+        return 1000.0 * np.exp(-0.5 * ((offsets_m - plane_mm / 1000.0) / 2.0e-3) ** 2)
+
+    found = find_image_plane(profile, 0.0, spec)
+    assert found.offset_m * 1000.0 == pytest.approx(plane_mm, abs=0.01)
+    assert max(abs(v) for v in visited) <= spec.max_elevation_offset_mm / 1000.0 + 1e-9
+
+
+def test_elevation_search_without_a_peak_in_reach_fails_clearly():
+    with pytest.raises(ElevationFitError, match="no amplitude peak within"):
+        find_image_plane(lambda offsets_m, n: np.zeros(len(offsets_m)), 0.0, CalibrationSpec())
+
+
+def test_the_next_search_starts_where_the_plane_found_so_far_predicts():
+    assert predict_offset([], 0.01, 0.04) == 0.0
+    tilted = [(x, z, 0.001 + 0.05 * x - 0.02 * z) for x, z in ((-0.01, 0.03), (0.01, 0.03), (0.0, 0.05))]
+    assert predict_offset(tilted, 0.02, 0.06) == pytest.approx(0.001 + 0.05 * 0.02 - 0.02 * 0.06)
 
 
 # -- hil calibrate --------------------------------------------------------------------------------

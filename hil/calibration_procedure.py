@@ -1,5 +1,6 @@
-"""The calibration run: the robot visits a pattern around the sweep region, the scanner localises
-the tip at each point, and the probe pose and the scanner lag are solved from what was measured.
+"""The calibration run: the robot visits the pattern of `calibration.pattern` around the sweep
+region, the scanner localises the tip at each point, and the probe pose and the scanner lag are
+solved by `calibration.spatial` and `calibration.temporal` from what was measured.
 
 It works on any rig through `hil.acquisition.Acquisition`, exactly like a sweep: emission only
 while the robot dwells at a point (off during every move) or during the periodic motion of the
@@ -8,8 +9,8 @@ nominal pose in force, frames, tips, events).
 
 The pattern, starting from the rig's nominal probe pose:
 1. Elevation searches at a few points spread over the region (lateral x axial): the tip steps
-   along the nominal elevation direction, a coarse scan then a fine one around its peak; the
-   offset where the tip's coherent amplitude peaks (`spatial.fit_elevation_peak`) is in the
+   along the nominal elevation direction, a coarse scan then a fine one around its peak
+   (`pattern.find_image_plane`); the offset where the tip's coherent amplitude peaks is in the
    image plane. The tip dwells there and is localised: a matched pair whose probe elevation is
    0 by construction. These pairs alone fix the whole pose (`spatial.solve_rigid`).
 2. An in-plane grid over the sweep region, placed in the plane found in 1, refines the
@@ -21,27 +22,25 @@ The pattern, starting from the rig's nominal probe pose:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from scipy.signal import hilbert
 
-from calibration.spatial import (
-    DegeneratePointSet,
-    ElevationFitError,
-    RigidFit,
-    fit_elevation_peak,
-    pose_difference,
-    solve_rigid,
-    solve_rigid_robust,
+from calibration import pattern
+from calibration.pattern import (
+    CalibrationResult,
+    CalibrationSpec,
+    PointMeasurement,
+    coherent_amplitude,
+    find_image_plane,
+    predict_offset,
 )
+from calibration.spatial import DegeneratePointSet, ElevationFitError, solve_rigid, solve_rigid_robust
 from calibration.temporal import LagEstimate, LagEstimationError, estimate_lag
 from drivers.geometry import RigidTransform, rotation_from_euler_xyz_deg, rotation_vector_from_rotation
-from drivers.interfaces import ChannelFrame, PathWaypoint, PoseSample, TcpPose
+from drivers.interfaces import PathWaypoint, PoseSample, TcpPose
 from hil.acquisition import Acquisition, FrameRecord, RunAborted, RunContext, RunStats
 from hil.config import Protocol, Rig
 from hil.plan import PreflightError, plan_sweep, preflight
@@ -51,88 +50,9 @@ from hil.tracking.tracker import Tracker
 
 FloatArray = npt.NDArray[np.float64]
 
-__all__ = [
-    "CalibrationProcedure", "CalibrationResult", "CalibrationSpec", "PointMeasurement", "coherent_amplitude",
-    "grid_points", "preflight_calibration", "search_points",
-]
-
-
-@dataclass(frozen=True)
-class CalibrationSpec:
-    """The pattern and its timing. Positions are in the probe frame (mm), relative to the sweep centre."""
-
-    grid_lateral_fractions: tuple[float, ...] = (-1.0, -0.5, 0.0, 0.5, 1.0)   # of half the sweep length
-    grid_axial_offsets_mm: tuple[float, ...] = (-10.0, 0.0, 10.0)
-    search_lateral_fractions: tuple[float, ...] = (-0.8, 0.0, 0.8)
-    search_axial_offsets_mm: tuple[float, ...] = (-8.0, 8.0)
-    coarse_half_range_mm: float = 6.0
-    coarse_step_mm: float = 1.0
-    coarse_frames: int = 2
-    max_elevation_offset_mm: float = 15.0        # how far a search may wander from the nominal plane
-    fine_half_range_mm: float = 1.5
-    fine_step_mm: float = 0.5
-    fine_frames: int = 4
-    dwell_frames: int = 6
-    min_frames: int = 3                           # accepted frames a point needs
-    periodic_amplitude_mm: float = 10.0
-    periodic_speed_mm_s: float = 20.0
-    periodic_accel_mm_s2: float = 200.0
-    periodic_cycles: int = 3
-    periodic_lead_in_s: float = 0.3
-    max_lag_ms: float = 500.0
-
-
-@dataclass(frozen=True)
-class PointMeasurement:
-    kind: str                   # "search" (in the plane by the elevation peak) or "grid"
-    base_m: FloatArray          # the robot's tool tip (base)
-    probe_m: FloatArray         # the localised tip: (lateral, 0, axial)
-    n_frames: int               # frames accepted of those taken
-    n_taken: int
-    spread_mm: float            # rms scatter of the accepted localisations
-    elevation_offset_mm: float | None = None   # search points: the peak, along the nominal elevation axis
-
-
-@dataclass
-class CalibrationResult:
-    fit: RigidFit
-    points: list[PointMeasurement]
-    lag: LagEstimate | None
-    nominal: RigidTransform
-    searches_failed: list[str] = field(default_factory=list)
-
-    @property
-    def probe_in_base(self) -> RigidTransform:
-        return self.fit.probe_in_base
-
-    def misalignment(self) -> dict[str, float]:
-        return pose_difference(self.fit.probe_in_base, self.nominal)
-
+__all__ = ["CalibrationProcedure", "grid_points", "preflight_calibration", "search_points"]
 
 ProgressFn = Callable[[str, float], None]
-
-
-def coherent_amplitude(frame: ChannelFrame, lateral_m: float, axial_m: float, half_window_m: float = 1.5e-3) -> float:
-    """The tip's signal strength, in ADC counts: the largest envelope of the delay-and-sum trace
-    along the one-way arrival curve of (lateral, axial), over a window covering both edge pulses.
-
-    Unlike the tracker's amplitude (relative to the frame's brightest envelope, so always near 1
-    for a lone tip) this is absolute, and coherent over the aperture, so noise averages down.
-    """
-    samples = frame.samples.astype(np.float64)
-    n_s, n_ch = samples.shape
-    analytic = hilbert(samples, axis=0)
-    xe = (np.arange(n_ch) - (n_ch - 1) / 2) * frame.element_pitch_m
-    arrival = (np.hypot(lateral_m - xe, axial_m) / frame.sound_speed_m_s - frame.t0_s) * frame.fs_hz
-    half = max(1, math.ceil(half_window_m / frame.sound_speed_m_s * frame.fs_hz))
-    idx = arrival[None, :] + np.arange(-half, half + 1)[:, None]
-    i0 = np.floor(idx).astype(np.int64)
-    inside = (i0 >= 0) & (i0 < n_s - 1)
-    i0 = np.clip(i0, 0, n_s - 2)
-    frac = idx - i0
-    cols = np.arange(n_ch)[None, :]
-    trace = (analytic[i0, cols] * (1 - frac) + analytic[i0 + 1, cols] * frac) * inside
-    return float(np.abs(trace.sum(axis=1)).max())
 
 
 class _CalibrationAcquisition(Acquisition):
@@ -203,7 +123,7 @@ class CalibrationProcedure:
         # 1. elevation searches: points in the image plane, from the nominal pose
         found: list[tuple[float, float, float]] = []    # (lateral, axial, offset) in the nominal frame
         for lateral, axial in searches:
-            predicted = _predict_offset(found, lateral, axial)
+            predicted = predict_offset(found, lateral, axial)
             try:
                 m = self._elevation_search(lateral, axial, predicted)
             except ElevationFitError as exc:
@@ -312,35 +232,15 @@ class CalibrationProcedure:
         return out
 
     def _elevation_search(self, lateral: float, axial: float, predicted_m: float) -> PointMeasurement | None:
-        s = self.spec
-        limit = s.max_elevation_offset_mm / 1000.0
-        half, step = s.coarse_half_range_mm / 1000.0, s.coarse_step_mm / 1000.0
-        centre = float(np.clip(predicted_m, -limit + half, limit - half))
-        offsets: list[float] = []
-        amps: list[float] = []
-        while True:  # coarse: widen the window towards the peak until the peak is inside it
-            todo = [o for o in np.arange(centre - half, centre + half + step / 2, step)
-                    if abs(o) <= limit + 1e-9 and not any(abs(o - q) < step / 4 for q in offsets)]
-            if todo:
-                offsets += [float(o) for o in todo]
-                amps += list(self._profile(lateral, axial, np.array(todo), s.coarse_frames))
-            o_arr, a_arr = np.array(offsets), np.array(amps)
-            top = float(o_arr[int(np.argmax(a_arr))])
-            if a_arr.max() > 0 and top - o_arr.min() >= step / 2 and o_arr.max() - top >= step / 2:
-                break
-            if a_arr.max() <= 0 or not todo:
-                raise ElevationFitError(
-                    f"no amplitude peak within ±{s.max_elevation_offset_mm} mm of the nominal plane")
-            centre = float(np.clip(top, -limit + half, limit - half))
-        coarse = fit_elevation_peak(o_arr, a_arr)
-        # fine: around the coarse peak
-        fh, fs = s.fine_half_range_mm / 1000.0, s.fine_step_mm / 1000.0
-        fine_offsets = np.clip(np.arange(coarse - fh, coarse + fh + fs / 2, fs), -limit, limit)
-        fine_amps = self._profile(lateral, axial, fine_offsets, s.fine_frames)
-        peak = fit_elevation_peak(fine_offsets, fine_amps)
+        def profile(offsets_m: FloatArray, n_frames: int) -> FloatArray:
+            return self._profile(lateral, axial, offsets_m, n_frames)
+
+        found = find_image_plane(profile, predicted_m, self.spec)
+        peak, coarse = found.offset_m, found.coarse_offset_m
         self.event("info", "elevation_peak", f"at ({lateral * 1e3:.1f}, {axial * 1e3:.1f}) mm: image plane at "
                    f"{peak * 1e3:+.3f} mm along the nominal elevation axis (coarse {coarse * 1e3:+.2f} mm)")
-        return self._measure_at(self.nominal.apply([lateral, peak, axial]), "search", s.dwell_frames, peak * 1000.0)
+        return self._measure_at(self.nominal.apply([lateral, peak, axial]), "search", self.spec.dwell_frames,
+                                peak * 1000.0)
 
     def _temporal(self, probe_in_base: RigidTransform) -> LagEstimate:
         acq, s = self.acq, self.spec
@@ -393,19 +293,13 @@ def _centre_m(protocol: Protocol) -> tuple[float, float]:
 
 
 def search_points(protocol: Protocol, spec: CalibrationSpec) -> list[tuple[float, float]]:
-    """(lateral, axial) of the elevation searches: spread over the sweep region."""
-    cx, cz = _centre_m(protocol)
-    h = protocol.sweep.length_mm / 2000.0
-    return [(cx + f * h, max(cz + dz / 1000.0, 0.01)) for dz in spec.search_axial_offsets_mm
-            for f in spec.search_lateral_fractions]
+    """(lateral, axial) of the elevation searches: spread over the protocol's sweep region."""
+    return pattern.search_points(_centre_m(protocol), protocol.sweep.length_mm / 1000.0, spec)
 
 
 def grid_points(protocol: Protocol, spec: CalibrationSpec) -> list[tuple[float, float]]:
-    """(lateral, axial) of the in-plane grid: the sweep's length, and around its depth."""
-    cx, cz = _centre_m(protocol)
-    h = protocol.sweep.length_mm / 2000.0
-    return [(cx + f * h, max(cz + dz / 1000.0, 0.01)) for dz in spec.grid_axial_offsets_mm
-            for f in spec.grid_lateral_fractions]
+    """(lateral, axial) of the in-plane grid: the protocol's sweep length, and around its depth."""
+    return pattern.grid_points(_centre_m(protocol), protocol.sweep.length_mm / 1000.0, spec)
 
 
 def preflight_calibration(protocol: Protocol, rig: Rig, spec: CalibrationSpec) -> None:
@@ -431,19 +325,6 @@ def preflight_calibration(protocol: Protocol, rig: Rig, spec: CalibrationSpec) -
             break
     if problems:
         raise PreflightError("; ".join(problems))
-
-
-def _predict_offset(found: list[tuple[float, float, float]], lateral: float, axial: float) -> float:
-    """Where the image plane should be at (lateral, axial), from the searches done so far."""
-    if not found:
-        return 0.0
-    f = np.array(found)
-    if len(f) >= 3:
-        design = np.column_stack([np.ones(len(f)), f[:, 0], f[:, 1]])
-        if np.linalg.matrix_rank(design) == 3:
-            coef, *_ = np.linalg.lstsq(design, f[:, 2], rcond=None)
-            return float(coef[0] + coef[1] * lateral + coef[2] * axial)
-    return float(f[:, 2].mean())
 
 
 def _fmt(values: tuple[float, ...]) -> str:
