@@ -124,3 +124,68 @@ def test_the_protocols_precision_reaches_the_detector(tmp_path, precision):
         det = prepare_run(req).detector
         assert getattr(det, "precision", None) == precision, detector
         assert len(getattr(det, "checksum", "")) == 64, detector      # the recording's model_checksum
+
+
+def test_every_tip_field_is_what_the_tracker_produced(short_run, read_mcap):
+    """/tracking/tip read back with rosbags, field by field (every field its schema has), against the
+    tracker run again on the recorded frames with the recorded detector and tracking settings."""
+    import dataclasses
+
+    from drivers.interfaces import ChannelFrame
+    from hil.replay import read_metadata, recorded_protocol
+    from hil.tracking.registry import make_detector
+    from hil.tracking.tracker import Tracker
+
+    path = short_run.out_dir / "recording.mcap"
+    rec = read_mcap(path)
+    meta = read_metadata(path)["hil.run"]
+    tracking = recorded_protocol(read_metadata(path), path).tracking
+    tracker = Tracker(make_detector(meta["detector"], precision=meta["detector_precision"]), tracking)
+    infos = [m for _, _, m in rec["/scanner/frame_info"]]
+    tips = [m for _, _, m in rec["/tracking/tip"]]
+    assert len(tips) == len(infos) > 20
+    fields = [f.name for f in dataclasses.fields(tips[0]) if f.name != "header" and not f.name.startswith("_")]
+    assert {"frame_sequence", "detected", "valid", "lateral_m", "axial_m", "score", "amplitude", "detector"} <= set(
+        fields)
+    float32 = {"score", "amplitude"}
+    seen = {name: set() for name in fields}
+    for (_, _, image), info, msg in zip(rec["/scanner/channel_data"], infos, tips, strict=True):
+        samples = np.frombuffer(image.data.tobytes(), dtype="<i2").reshape(image.height, image.width)
+        frame = ChannelFrame(samples.copy(), info.fs_hz, info.sound_speed_m_s, info.element_pitch_m, info.t0_s,
+                             info.frame_counter, info.pulse_id, info.scanner_stamp_ns)
+        tip = tracker.track(frame).tip
+        assert (_stamp(msg.header), msg.header.frame_id) == (_stamp(info.header), "probe")
+        for name in fields:
+            assert hasattr(tip, name), f"TipEstimate has no {name}: what fills /tracking/tip's {name}?"
+            expected = np.float32(getattr(tip, name)) if name in float32 else getattr(tip, name)
+            assert getattr(msg, name) == expected, (name, info.frame_counter)
+            seen[name].add(getattr(msg, name))
+    # the comparison could tell a field from another: the values differ between fields and frames
+    assert seen["detected"] == {True} and seen["valid"] == {False, True}
+    assert all(len(seen[name]) > 10 for name in ("lateral_m", "axial_m", "score", "amplitude", "frame_sequence"))
+
+
+def test_the_calibrated_lag_puts_the_scanner_stamps_on_the_robots_clock(tmp_path, read_mcap):
+    """Scanner stamps 30 ms late, no trigger box: with `lag_ms` 30 the pulse stamps are the true
+    pulse times, and the error against the robot is as small as without any lag."""
+    import json
+
+    rig_path = ROOT / "protocols" / "sim_rig_misaligned_lag.yaml"
+    rig = load_rig(rig_path)
+    assert rig.sim is not None and rig.sim.scanner_lag_ms == 30
+    assert rig.trigger is not None and rig.trigger.kind == "scanner"
+    truth = rig.sim.probe_pose_in_base.transform()
+    calibration = tmp_path / "cal.json"
+    calibration.write_text(json.dumps({"rig": rig.name, "probe_pose_in_base": {},
+                                       "matrix": truth.matrix().tolist(), "rms_residual_mm": 0.01, "lag_ms": 30.0}))
+    protocol = short_protocol(tmp_path, cycles=1, length_mm=12.0)
+    req = RunRequest(protocol, load_protocol(protocol), rig_path, rig, calibration, tmp_path / "out", 0, False)
+    result = execute_run(prepare_run(req))
+    assert result.cause is None
+    rec = read_mcap(result.out_dir / "recording.mcap")
+    for _, _, info in rec["/scanner/frame_info"]:
+        assert _stamp(info.header) - info.scanner_stamp_ns == 30_000_000
+    # 30 ms at 9 mm/s would be 0.27 mm of lateral error, alternating with the direction of the sweep
+    r = result.report
+    assert r["n_valid"] > 15
+    assert r["mae_lateral_mm"] < 0.05 and r["truth_mae_lateral_mm"] < 0.05, r

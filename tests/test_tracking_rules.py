@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import pytest
+
 from hil.config import SelectionSpec, TrackingSpec, ValiditySpec
 from hil.tracking.detection import Detection
 from hil.tracking.selection import select_tip, selection_key
@@ -89,3 +93,45 @@ def test_tracker_reports_chosen_tip_and_validity():
     assert (r2.tip.detected, r2.tip.valid, r2.tip.lateral_m) == (True, True, 0.003)
     assert len(r2.detections) == 2
     assert (r3.tip.detected, r3.tip.valid, r3.tip.detector) == (False, False, "fixed")
+
+
+def test_the_motion_limit_holds_across_the_whole_window_not_only_between_neighbours():
+    window = ValidityWindow(ValiditySpec(window_frames=5, max_motion_mm=10.0))
+    # 3 mm a frame: every neighbour within the limit, the first and the last frame 12 mm apart
+    assert [window.update(True, 0.9, 0.003 * i, 0.04) for i in range(5)] == [False] * 5
+    steady = ValidityWindow(ValiditySpec(window_frames=5, max_motion_mm=10.0))
+    assert [steady.update(True, 0.9, 0.002 * i, 0.04) for i in range(5)][-1] is True   # 8 mm across
+
+
+def test_on_the_learned_path_the_brighter_source_is_the_tip_though_the_fainter_scores_higher():
+    """Two sources, the fainter one proximal and scored higher by the learned detector: the
+    selection's amplitude term, read from the channel data, must decide for the brighter one."""
+    import numpy as np
+
+    from drivers.interfaces import ChannelFrame
+    from hil.config import load_protocol
+    from hil.tracking.amplitude import signal_amplitude
+    from hil.tracking.registry import make_detector
+    from sim_backends.acoustics import ProbeGeometry, Sphere, render_frame
+
+    tracking = load_protocol(Path(__file__).resolve().parents[1] / "protocols" / "lateral_sweep.yaml").tracking
+    assert tracking.detector == "amplitude_aware"
+    detector = make_detector(tracking.detector, precision=tracking.precision)
+    g = ProbeGeometry()
+    bright = Sphere(-4e-3, 45e-3, 1.5e-3, amplitude=1.0)
+    faint = Sphere(8e-3, 35e-3, 2.0e-3, amplitude=0.5)
+    samples = render_frame(g, [bright, faint], 1540.0, -2.0, np.random.default_rng(0))
+    frame = ChannelFrame(samples, g.fs_hz, 1540.0, g.pitch_m, 0.0, 7, 7, 0)
+
+    def near(d, s):
+        return abs(d.lateral_m - s.lateral_m) < 0.5e-3 and abs(d.axial_m - s.axial_m) < 0.5e-3
+
+    found = detector.detect(frame)
+    (b,) = [d for d in found if d.label == "source" and near(d, bright)]
+    (f,) = [d for d in found if d.label == "source" and near(d, faint)]
+    assert f.score > b.score + 0.05                        # the premise: the score alone picks the faint one
+    for d in (b, f):                                       # the amplitude is the channel data's
+        assert d.amplitude == pytest.approx(signal_amplitude(frame, d.lateral_m, d.axial_m), abs=1e-12)
+    assert b.amplitude > f.amplitude + 0.2
+    tip = Tracker(detector, tracking).track(frame).tip
+    assert tip.detected and near(tip, bright), (tip, found)
