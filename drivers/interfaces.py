@@ -95,16 +95,42 @@ class PoseSample:
 
 
 @dataclass(frozen=True)
+class SafetyCause:
+    """A named reason the arm cannot run: `code` for /events, `text`, and the operator's `action`."""
+
+    code: str
+    text: str
+    action: str
+
+
+@dataclass(frozen=True)
 class RobotState:
     connected: bool
     program_running: bool
     protective_stop: bool
     emergency_stop: bool
     moving: bool
+    causes: tuple[SafetyCause, ...] = ()  # what keeps the arm from running, as its controller says
 
     @property
     def healthy(self) -> bool:
-        return self.connected and self.program_running and not (self.protective_stop or self.emergency_stop)
+        return (self.connected and self.program_running and not (self.protective_stop or self.emergency_stop)
+                and not self.causes)
+
+    @property
+    def summary(self) -> str:
+        """One line for a person: the named causes, else what is missing."""
+        if self.causes:
+            return "; ".join(c.text for c in self.causes)
+        if not self.connected:
+            return "connection to the controller lost"
+        if self.protective_stop:
+            return "protective stop"
+        if self.emergency_stop:
+            return "emergency stop"
+        if not self.program_running:
+            return "control script not running (stopped on the pendant or by the controller)"
+        return "ready"
 
 
 @runtime_checkable

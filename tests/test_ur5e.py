@@ -34,6 +34,10 @@ OFFSET_NS = HOST_T0_NS - 100_000_000_000
 START = TcpPose(0.4, -0.1, 0.3, 0.0, math.pi, 0.0)
 
 
+def NO_PROBE(host: str, timeout_s: float) -> None:
+    """The fakes need no network: the RTDE handshake probe is tested on loopback in test_robot_deadlines."""
+
+
 class FakeClock:
     def __init__(self, t_ns: int = HOST_T0_NS) -> None:
         self.t_ns = t_ns
@@ -70,6 +74,7 @@ class FakeReceive:
         self.connected = True
         self.disconnects = 0
         self.status_reads = 0
+        self.mode_reads = 0
         self.reconnect_calls = 0
         self.reconnect_raises: Exception | None = None
         self.reconnect_raises_forever = False
@@ -104,6 +109,22 @@ class FakeReceive:
     def isEmergencyStopped(self) -> bool:
         self.status_reads += 1
         return self.emergency
+
+    # the controller's modes, as UR numbers them: RUNNING, NORMAL, only the "normal" bit
+    robot_mode, safety_mode, safety_bits, runtime_state = 7, 1, 0b1, 2
+
+    def getRobotMode(self) -> int:
+        self.mode_reads += 1
+        return self.robot_mode
+
+    def getSafetyMode(self) -> int:
+        return self.safety_mode
+
+    def getSafetyStatusBits(self) -> int:
+        return self.safety_bits
+
+    def getRuntimeState(self) -> int:
+        return self.runtime_state
 
     def isConnected(self) -> bool:
         return self.connected
@@ -163,6 +184,7 @@ class FakeControl:
         self.steady = True
         self.program_running = True
         self.connected = True
+        self.reupload_starts_script = True
 
     def _move(self, name: str, *args: Any) -> bool:
         self.calls.append((name, args))
@@ -202,6 +224,11 @@ class FakeControl:
     def isConnected(self) -> bool:
         return self.connected
 
+    def reuploadScript(self) -> bool:
+        self.calls.append(("reuploadScript", ()))
+        self.program_running = self.reupload_starts_script
+        return True
+
     def disconnect(self) -> None:
         self.calls.append(("disconnect", ()))
         self.connected = False
@@ -235,7 +262,7 @@ class Rig:
             return self.rx
 
         self.robot = UR5eRobot(HOST, self.clock, control_factory=control_factory,
-                               receive_factory=receive_factory, port_probe=port_probe)
+                               receive_factory=receive_factory, port_probe=port_probe, handshake_probe=NO_PROBE)
 
 
 @pytest.fixture
@@ -293,7 +320,8 @@ def test_offset_is_the_smallest_host_minus_controller_difference() -> None:
     controller_s = [CONTROLLER_T0_S + 0.002 * i for i in range(len(latencies_us))]
     host_ns = [round(c * 1e9) + OFFSET_NS + lat_us * 1000
                for c, lat_us in zip(controller_s, latencies_us, strict=True)]
-    r = Rig(receive=FakeReceive(timestamps_s=controller_s), clock=ScriptedClock(host_ns))
+    # the first stamp is read by connect's wait for the first package, before the offset reads
+    r = Rig(receive=FakeReceive(timestamps_s=[CONTROLLER_T0_S - 0.002, *controller_s]), clock=ScriptedClock(host_ns))
     r.robot.connect()
     try:
         assert r.robot.clock_offset_ns == OFFSET_NS + 120_000
@@ -365,7 +393,7 @@ def test_connect_failure_names_the_host() -> None:
         raise RuntimeError("connection timed out")
 
     robot = UR5eRobot(HOST, FakeClock(), receive_factory=refuse,
-                      control_factory=lambda host: FakeControl(FakeReceive()))
+                      control_factory=lambda host: FakeControl(FakeReceive()), handshake_probe=NO_PROBE)
     with pytest.raises(DeviceError, match=re.escape(HOST)) as info:
         robot.connect()
     assert "connection timed out" in str(info.value)
@@ -378,7 +406,8 @@ def test_control_failure_releases_the_receive_interface() -> None:
     def refuse(host: str) -> FakeControl:
         raise RuntimeError("RTDE control script is not running")
 
-    robot = UR5eRobot(HOST, FakeClock(), control_factory=refuse, receive_factory=lambda h, f: rx)
+    robot = UR5eRobot(HOST, FakeClock(), control_factory=refuse, receive_factory=lambda h, f: rx,
+                      handshake_probe=NO_PROBE)
     with pytest.raises(DeviceError, match=rf"{re.escape(HOST)}.*Remote Control"):
         robot.connect()
     assert rx.disconnects == 1
@@ -396,7 +425,7 @@ def test_commands_before_connect_raise_device_error() -> None:
 
 def test_poller_skips_empty_packages() -> None:
     # ur_rtde reads stamp 0 and an all-zero pose until a package is in: never a sample.
-    rx = FakeReceive(timestamps_s=[CONTROLLER_T0_S] * 8 + [0.0])  # connect's offset reads, then empty
+    rx = FakeReceive(timestamps_s=[CONTROLLER_T0_S] * 9 + [0.0])  # connect's first-package and offset reads, then empty
     r = Rig(receive=rx)
     r.robot.connect()
     try:
@@ -766,7 +795,7 @@ def test_bad_path_is_refused_before_anything_is_sent(rig: Rig, waypoints: list[P
 def test_lab_limits_may_tighten_but_not_loosen() -> None:
     robot = UR5eRobot(HOST, FakeClock(), max_speed_m_s=0.05,
                       control_factory=lambda h: FakeControl(FakeReceive()),
-                      receive_factory=lambda h, f: FakeReceive())
+                      receive_factory=lambda h, f: FakeReceive(), handshake_probe=NO_PROBE)
     robot.connect()
     try:
         with pytest.raises(ValueError, match=r"speed_m_s = 0.06 m/s: allowed range is \(0, 0.05\]"):

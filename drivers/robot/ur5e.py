@@ -30,12 +30,16 @@ from typing import Any, Protocol
 from drivers.interfaces import (
     Clock,
     DeviceError,
+    DeviceTimeout,
     PathWaypoint,
     PoseSample,
     RobotFault,
     RobotState,
+    SafetyCause,
     TcpPose,
 )
+from drivers.robot.rtde_probe import probe_rtde
+from drivers.robot.ur_safety import decode_safety
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +71,12 @@ _ASYNC_START_GRACE_S = 1.0        # see motion_done()
 _JOIN_TIMEOUT_S = 2.0
 
 RTDE_PORT = 30004                 # fixed on every UR controller; ur_rtde offers no other
+DEFAULT_CONNECT_TIMEOUT_S = 3.0   # connect + first reply of the controller, unless the rig file says otherwise
+_RUNTIME_STATE_PLAYING = 2        # RTDE runtime_state: ur_rtde's isProgramRunning()
+_RUNTIME_STATE_NAMES = {0: "STOPPING", 1: "STOPPED", 2: "PLAYING", 3: "PAUSING", 4: "PAUSED", 5: "RESUMING"}
+_SCRIPT_POLL_S = 0.02
+_REMOTE_CONTROL_ACTION = ("on the pendant tap the Local/Remote icon at the top right and choose Remote Control "
+                          "(if it is missing, enable it first under Settings > System > Remote Control)")
 _PROBE_TIMEOUT_S = 0.2            # TCP probe of the RTDE port before each reconnect attempt
 _RECONNECT_MIN_S = 0.05           # reconnect backoff: doubles from this after each failed attempt,
 _RECONNECT_MAX_S = 1.0            # up to this
@@ -108,6 +118,8 @@ class RtdeControl(Protocol):
 
     def isConnected(self) -> bool: ...
 
+    def reuploadScript(self) -> bool: ...
+
     def disconnect(self) -> None: ...
 
 
@@ -120,6 +132,14 @@ class RtdeReceive(Protocol):
 
     def isEmergencyStopped(self) -> bool: ...
 
+    def getRobotMode(self) -> int: ...
+
+    def getSafetyMode(self) -> int: ...
+
+    def getSafetyStatusBits(self) -> int: ...
+
+    def getRuntimeState(self) -> int: ...
+
     def isConnected(self) -> bool: ...
 
     def reconnect(self) -> bool: ...
@@ -130,6 +150,8 @@ class RtdeReceive(Protocol):
 ControlFactory = Callable[[str], RtdeControl]
 ReceiveFactory = Callable[[str, float], RtdeReceive]
 PortProbe = Callable[[str], None]  # raises OSError unless the controller's RTDE port accepts a connection
+# (host, timeout_s): returns once the controller answers RTDE, else raises DeviceTimeout / DeviceError
+HandshakeProbe = Callable[[str, float], None]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -278,6 +300,8 @@ class UR5eRobot:
         max_speed_m_s: float = UR5E_MAX_TCP_SPEED_M_S,
         max_accel_m_s2: float = UR5E_MAX_TCP_ACCEL_M_S2,
         port_probe: PortProbe | None = None,
+        connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S,
+        handshake_probe: HandshakeProbe | None = None,
     ) -> None:
         if not host:
             raise ValueError("host: must name the controller (IP address or hostname)")
@@ -287,7 +311,12 @@ class UR5eRobot:
         # The lab may tighten the driver's ceilings, never loosen them.
         _check_range("max_speed_m_s", max_speed_m_s, UR5E_MAX_TCP_SPEED_M_S, "m/s")
         _check_range("max_accel_m_s2", max_accel_m_s2, UR5E_MAX_TCP_ACCEL_M_S2, "m/s^2")
+        _check_range("connect_timeout_s", connect_timeout_s, 60.0, "s")
         self.host = host
+        self.connect_timeout_s = float(connect_timeout_s)
+        self._handshake_probe: HandshakeProbe = handshake_probe or probe_rtde
+        self.script_note = ""       # what connect() found of the control script, for `hil doctor`
+        self.script_uploads = 0     # control scripts this driver had to upload anew (after a stop)
         self._clock = clock
         self._frequency_hz = float(frequency_hz)
         self._control_factory: ControlFactory = control_factory or _default_control_factory
@@ -318,8 +347,18 @@ class UR5eRobot:
     # -- lifecycle ---------------------------------------------------------------------------
 
     def connect(self) -> None:
+        """Connect both interfaces, within `connect_timeout_s` for the controller's first answers.
+
+        Order matters. The Python probe first: ur_rtde's constructors wait without a timeout and
+        hold the GIL, so only a controller that answered RTDE in time is handed to them. Then the
+        read-only receive interface, whose safety state decides whether the control interface is
+        opened at all: an arm in a stop, powered off or with its brakes on cannot start a program,
+        and the operator is told what to do on the pendant instead. The control interface then
+        uploads ur_rtde's control script; one that does not start is uploaded once more.
+        """
         if self._control is not None:
             return
+        self._handshake_probe(self.host, self.connect_timeout_s)
         # Receive first: it is read-only, so a refused connection leaves no script on the controller.
         try:
             receive = self._receive_factory(self.host, self._frequency_hz)
@@ -329,14 +368,36 @@ class UR5eRobot:
                 f"at {self._frequency_hz} Hz: {exc}"
             ) from exc
         try:
+            self._wait_first_package(receive)
+            causes = self._causes(receive)
+            if causes:
+                raise RobotFault(self._not_ready_message(causes))
+            runtime_state = _ask(receive.getRuntimeState, None)
+        except Exception:
+            self._release_receive(receive)
+            raise
+        try:
             control = self._control_factory(self.host)
         except Exception as exc:
             self._release_receive(receive)
+            if "remote control" in str(exc).lower():
+                raise DeviceError(f"UR5e at {self.host}: the arm is in Local mode and refuses hil's control "
+                                  f"script. To do: {_REMOTE_CONTROL_ACTION} ({exc})") from exc
             raise DeviceError(
                 f"UR5e at {self.host}: cannot open the RTDE control interface "
                 f"(is the pendant in Remote Control mode?): {exc}"
             ) from exc
         try:
+            if isinstance(runtime_state, int) and runtime_state != _RUNTIME_STATE_PLAYING:
+                # ur_rtde's constructor uploads its script when none plays, as after a stop or a reboot
+                self.script_uploads += 1
+                self.script_note = (f"the control script was not running (runtime state "
+                                    f"{_RUNTIME_STATE_NAMES.get(runtime_state, runtime_state)}, as a stop or a "
+                                    "restart leaves it): uploaded anew")
+            else:
+                self.script_note = "control script uploaded"
+            if not _ask(control.isProgramRunning, False):
+                self._reupload(control, receive)
             offset_ns = self._estimate_offset_ns(receive)
         except Exception:
             _quietly(control.disconnect, f"UR5e at {self.host}: disconnect control")
@@ -349,6 +410,67 @@ class UR5eRobot:
         self._poller = threading.Thread(target=self._poll, name=f"ur5e-poses-{self.host}", daemon=True)
         self._poller.start()
         log.info("UR5e at %s: connected, controller-to-host offset %d ns", self.host, offset_ns)
+
+    def recover_control(self) -> str:
+        """Bring back the control script that a stop ended; returns what was done.
+
+        On a UR a protective stop or an e-stop ends ur_rtde's control script, and releasing the
+        stop does not restart it: every command would fail with "script not running". While a
+        cause remains (the stop not yet released, the arm powered off) nothing is sent and the
+        `RobotFault` says what to do on the pendant; once none does, the script is uploaded again.
+        """
+        control, receive = self._require_control(), self._require_receive()
+        causes = self._causes(receive)
+        if causes:
+            raise RobotFault(self._not_ready_message(causes))
+        if _ask(control.isProgramRunning, False):
+            return "control script running"
+        self._reupload(control, receive)
+        return "the stop was released but the control script had ended: re-uploaded, running"
+
+    def _reupload(self, control: RtdeControl, receive: RtdeReceive) -> None:
+        """ur_rtde's reuploadScript() returns once the script is sent, not when it runs: poll for it."""
+        try:
+            sent = bool(control.reuploadScript())
+        except Exception as exc:
+            raise RobotFault(f"UR5e at {self.host}: re-uploading the control script failed: {exc}") from exc
+        self.script_uploads += 1
+        deadline = time.monotonic() + self.connect_timeout_s
+        while sent and time.monotonic() < deadline:
+            if _ask(control.isProgramRunning, False):
+                self.script_note = "the control script had ended: re-uploaded, running"
+                return
+            time.sleep(_SCRIPT_POLL_S)
+        causes = self._causes(receive)
+        if causes:
+            raise RobotFault(self._not_ready_message(causes))
+        state = _ask(receive.getRuntimeState, None)
+        raise RobotFault(
+            f"UR5e at {self.host}: the control script does not start (runtime state "
+            f"{_RUNTIME_STATE_NAMES.get(state, state)} {self.connect_timeout_s:g} s after the upload). To do: on the "
+            f"pendant stop any program that is loaded or paused (the Run tab's stop button), close its pop-ups, "
+            f"check that the arm is in Remote Control, then run `hil doctor` again")
+
+    def _wait_first_package(self, receive: RtdeReceive) -> None:
+        """The receive interface is up once its first data package is in; within the deadline."""
+        deadline = time.monotonic() + self.connect_timeout_s
+        while not _ask(receive.getTimestamp, 0.0) > 0.0:
+            if time.monotonic() > deadline:
+                raise DeviceTimeout(f"UR5e at {self.host}: not answering: no RTDE data package within "
+                                    f"{self.connect_timeout_s:g} s of the connection")
+            time.sleep(1.0 / self._frequency_hz)
+
+    def _causes(self, receive: RtdeReceive) -> tuple[SafetyCause, ...]:
+        """The controller's own view of what keeps the arm from running; () where it cannot be read."""
+        robot_mode = _ask(receive.getRobotMode, None)
+        safety_mode = _ask(receive.getSafetyMode, None)
+        status_bits = _ask(receive.getSafetyStatusBits, None)
+        if not all(isinstance(v, int) for v in (robot_mode, safety_mode, status_bits)):
+            return ()
+        return decode_safety(int(robot_mode), int(safety_mode), int(status_bits))
+
+    def _not_ready_message(self, causes: Sequence[SafetyCause]) -> str:
+        return f"UR5e at {self.host}: not ready: " + "; ".join(f"{c.text}. To do: {c.action}" for c in causes)
 
     def close(self) -> None:
         if self._control is None and self._receive is None and self._poller is None:
@@ -658,6 +780,7 @@ class UR5eRobot:
             protective_stop=bool(_ask(receive.isProtectiveStopped, False)),
             emergency_stop=bool(_ask(receive.isEmergencyStopped, False)),
             moving=not bool(_ask(control.isSteady, True)),
+            causes=self._causes(receive),
         )
 
     # -- helpers -----------------------------------------------------------------------------
@@ -681,6 +804,9 @@ class UR5eRobot:
 
     def _fault_cause(self) -> str:
         receive, control = self._receive, self._control
+        causes = self._causes(receive) if receive is not None else ()
+        if causes:
+            return "; ".join(c.text for c in causes)
         if receive is not None and _ask(receive.isEmergencyStopped, False):
             return "emergency stop"
         if receive is not None and _ask(receive.isProtectiveStopped, False):
@@ -695,6 +821,11 @@ class UR5eRobot:
 
     def _refuse_if_stopped(self, what: str, clear_pending: bool = False) -> None:
         receive = self._require_receive()
+        causes = self._causes(receive)
+        if causes:
+            if clear_pending:
+                self._async_pending = False
+            raise RobotFault(f"UR5e at {self.host}: {what}: robot is in " + "; ".join(c.text for c in causes))
         for check, cause in ((receive.isEmergencyStopped, "emergency stop"),
                              (receive.isProtectiveStopped, "protective stop")):
             if _ask(check, False):
