@@ -25,6 +25,7 @@ from drivers.interfaces import (
     LaserPulse,
     LaserState,
     PoseSample,
+    RobotState,
     TcpPose,
 )
 from hil.config import Rig, WatchdogSpec
@@ -110,6 +111,7 @@ class Acquisition:
         self._seen_corrupt = 0
         self._last_frame_counter: int | None = None
         self._pending_pulses: list[LaserPulse] = []
+        self._robot_causes_reported: set[str] = set()
 
     # -- set-up ----------------------------------------------------------------------------------
     def write_header(self, context: RunContext, probe_in_base: RigidTransform) -> None:
@@ -140,7 +142,8 @@ class Acquisition:
             d.robot.set_tcp(TcpPose(x, y, z, rx, ry, rz))
         state = d.robot.state()
         if not state.healthy:
-            raise RunAborted(f"robot not ready: {state}")
+            self.report_robot_safety(state)
+            raise RunAborted(f"robot not ready: {state.summary}")
         self.drain_poses()
         self._last_pose_ns = self.clock.now_ns()
         status = d.laser.status()
@@ -169,7 +172,22 @@ class Acquisition:
     def check_robot(self, during: str) -> None:
         state = self.devices.robot.state()
         if not state.healthy:
-            raise RunAborted(f"robot fault while {during}: {state}")
+            self.report_robot_safety(state)
+            raise RunAborted(f"robot fault while {during}: {state.summary}")
+
+    def report_robot_safety(self, state: RobotState | None = None) -> None:
+        """Each named cause the robot's controller reports goes to /events once, as `robot_<cause>`,
+        with what the operator does on the pendant."""
+        if state is None:
+            try:
+                state = self.devices.robot.state()
+            except Exception as exc:  # the robot's own failure is already the run's cause
+                log.debug("robot state after a fault unreadable: %s", exc)
+                return
+        for cause in state.causes:
+            if cause.code not in self._robot_causes_reported:
+                self._robot_causes_reported.add(cause.code)
+                self.event("error", f"robot_{cause.code}", f"{cause.text}. To do: {cause.action}")
 
     # -- emission --------------------------------------------------------------------------------
     def start_emission(self, reason: str) -> None:
@@ -247,6 +265,7 @@ class Acquisition:
             cause = f"interrupted by the operator ({exc})"
         except (DeviceError, RunAborted, ValueError) as exc:
             cause = f"{type(exc).__name__}: {exc}"
+            self.report_robot_safety()  # a refused command names no cause; the controller does
         finally:
             self.finish(t_start_ns, cause, done_text)
         return cause

@@ -247,10 +247,10 @@ def doctor(
     checks = diagnose(rig, protocol)
     table = Table(title=f"hil doctor: rig {rig.name} ({rig_file})")
     table.add_column("device")
-    table.add_column("ready")
+    table.add_column("status")
     table.add_column("detail")
     for c in checks:
-        table.add_row(c.device, "[green]yes[/]" if c.ready else "[red]no[/]", c.detail)
+        table.add_row(c.device, f"[green]{c.status}[/]" if c.ready else f"[red]{c.status}[/]", c.detail)
     console.print(table)
     raise typer.Exit(EXIT_OK if all(c.ready for c in checks) else EXIT_FAILED)
 

@@ -230,6 +230,15 @@ class RobotProtectiveStopFault(_Fault):
     kind: Literal["robot_protective_stop"]
 
 
+RobotStopKind = Literal["protective_stop", "safeguard_stop", "emergency_stop_robot", "emergency_stop_system",
+                        "safety_violation", "safety_fault", "powered_off"]
+
+
+class RobotSafetyStopFault(_Fault):
+    kind: Literal["robot_safety_stop"]
+    stop: RobotStopKind = Field("protective_stop", description="which of a UR's stops the controller reports")
+
+
 class RobotPoseStallFault(_Fault):
     kind: Literal["robot_pose_stall"]
     duration_s: float = Field(0.2, gt=0, le=600)
@@ -237,7 +246,7 @@ class RobotPoseStallFault(_Fault):
 
 SimFault = Annotated[
     ScannerDisconnectFault | ScannerCorruptFrameFault | FrameDropFault | LaserSerialTimeoutFault
-    | LaserFaultFault | RobotProtectiveStopFault | RobotPoseStallFault,
+    | LaserFaultFault | RobotProtectiveStopFault | RobotSafetyStopFault | RobotPoseStallFault,
     Field(discriminator="kind"),
 ]
 
@@ -289,6 +298,21 @@ class RealScannerConfig(_Model):
     port: int = Field(..., ge=1, le=65535)
 
 
+class DeviceDeadlines(_Model):
+    """How long each device may take to accept a connection and give its first answer.
+
+    A device past its deadline is "not answering": `hil doctor` says so and `hil run` ends with
+    exit 1 before anything moves or emits. The laser's own replies time out as its dialect file
+    says (`reply_timeout_s`); `laser_s` bounds the whole of `hil doctor`'s laser check.
+    """
+
+    robot_s: float = Field(3.0, gt=0, le=60, description="UR controller: TCP connect and the RTDE handshake's "
+                           "reply, then the first data package")
+    laser_s: float = Field(5.0, gt=0, le=120, description="hil doctor's laser check: open, identify, status")
+    trigger_s: float = Field(1.0, gt=0, le=60, description="trigger box: the reply to each SYNC? at connect")
+    scanner_s: float = Field(2.0, gt=0, le=60, description="Vantage host: TCP connect")
+
+
 class Rig(_Model):
     name: str
     kind: Literal["sim", "real"]
@@ -302,6 +326,7 @@ class Rig(_Model):
     laser: RealLaserConfig | None = None
     trigger: TriggerConfig | None = None
     scanner: RealScannerConfig | None = None
+    deadlines: DeviceDeadlines = DeviceDeadlines()
 
     @model_validator(mode="after")
     def _check(self) -> Rig:

@@ -8,7 +8,7 @@ loopback TCP), driven by the same real drivers; only the robot is simulated at t
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from drivers.clock import WallClock
@@ -31,13 +31,19 @@ class RigDevices:
     _closers: list[Callable[[], None]] = field(default_factory=list)
     _closed: bool = False
 
-    def close(self) -> None:
-        """Release every device and stop the simulated servers; never raises, safe to repeat."""
+    def close(self, skip: Sequence[object] = ()) -> None:
+        """Release every device and stop the simulated servers; never raises, safe to repeat.
+
+        `skip`: devices not to touch, such as one whose connect never returned (`hil doctor`
+        abandons it: its close could wait on the same stuck call).
+        """
         if self._closed:
             return
         self._closed = True
-        for closer in [self.scanner.close, *([self.trigger.close] if self.trigger else []), self.laser.close,
-                       self.robot.close, *self._closers]:
+        devices: list[Scanner | PulseTrigger | Laser | Robot] = [
+            self.scanner, *([self.trigger] if self.trigger else []), self.laser, self.robot]
+        closers = [d.close for d in devices if not any(d is s for s in skip)]
+        for closer in [*closers, *self._closers]:
             with contextlib.suppress(Exception):  # closing must reach every device
                 closer()
 
@@ -64,16 +70,19 @@ def _build_real(rig: Rig, protocol: Protocol, scanner_lag_ns: int) -> RigDevices
 
     assert rig.robot and rig.laser and rig.scanner  # guaranteed by the rig model
     clock = WallClock()
+    deadlines = rig.deadlines
     robot = UR5eRobot(rig.robot.host, clock, frequency_hz=rig.robot.frequency_hz,
                       max_speed_m_s=min(UR5E_MAX_TCP_SPEED_M_S, rig.robot_limits.max_speed_mm_s / 1000.0),
-                      max_accel_m_s2=min(UR5E_MAX_TCP_ACCEL_M_S2, rig.robot_limits.max_accel_mm_s2 / 1000.0))
+                      max_accel_m_s2=min(UR5E_MAX_TCP_ACCEL_M_S2, rig.robot_limits.max_accel_mm_s2 / 1000.0),
+                      connect_timeout_s=deadlines.robot_s)
     dialect = load_dialect(Path(rig.laser.dialect)) if rig.laser.dialect else None
     laser = OpotekLaser(rig.laser.port, dialect=dialect, baud=rig.laser.baud)
     trigger: PulseTrigger | None = None
     if rig.trigger is not None and rig.trigger.kind == "serial_box":
         if not rig.trigger.port:
             raise ValueError("trigger.port is required for a serial_box trigger")
-        trigger = SerialTriggerBox(rig.trigger.port, clock.now_ns, baud=rig.trigger.baud)
+        trigger = SerialTriggerBox(rig.trigger.port, clock.now_ns, baud=rig.trigger.baud,
+                                   sync_timeout_s=deadlines.trigger_s)
     scanner = VantageScanner(rig.scanner.host, rig.scanner.port,
-                             reconnect_grace_s=protocol.watchdog.scanner_grace_s)
+                             reconnect_grace_s=protocol.watchdog.scanner_grace_s, connect_timeout_s=deadlines.scanner_s)
     return RigDevices(clock, robot, laser, trigger, scanner, scanner_lag_ns)

@@ -18,6 +18,7 @@ from hil.config import (
     LaserSerialTimeoutFault,
     RobotPoseStallFault,
     RobotProtectiveStopFault,
+    RobotSafetyStopFault,
     ScannerCorruptFrameFault,
     ScannerDisconnectFault,
     SimFault,
@@ -67,5 +68,7 @@ class FaultInjector:
                 self.laser.report_error(fault.code, fault.text)
         elif isinstance(fault, RobotProtectiveStopFault):
             self.robot.trip_protective_stop()
+        elif isinstance(fault, RobotSafetyStopFault):
+            self.robot.trip(fault.stop)
         elif isinstance(fault, RobotPoseStallFault):
             self.robot.stall_poses(fault.duration_s)

@@ -16,7 +16,9 @@ import numpy as np
 
 from drivers.interfaces import PathWaypoint, PoseSample, RobotFault, RobotState, TcpPose
 from drivers.motion import TrapezoidProfile
+from drivers.robot.ur_safety import RobotMode, SafetyMode, SafetyStatusBit, bits, decode_safety
 from sim_backends.clock import SimClock
+from sim_backends.rtde_controller import RUNTIME_STATE_PLAYING, STOPS
 
 CONTROLLER_PERIOD_NS = 2_000_000  # the UR5e's 500 Hz control and RTDE period
 
@@ -53,7 +55,11 @@ class SimRobot:
         self._rotvec = tuple(float(v) for v in rotvec)
         self._segments: list[_Segment] = []
         self._connected = False
-        self._protective_stop = False
+        # the controller's view, as a UR reports it (drivers/robot/ur_safety.py decodes it)
+        self._robot_mode = int(RobotMode.RUNNING)
+        self._safety_mode = int(SafetyMode.NORMAL)
+        self._safety_bits = bits(SafetyStatusBit.NORMAL)
+        self._runtime_state = RUNTIME_STATE_PLAYING
         self._tcp_offset = TcpPose(0, 0, 0, 0, 0, 0)
         self._last_sample_ns = (clock.now_ns() // CONTROLLER_PERIOD_NS) * CONTROLLER_PERIOD_NS
         self._stall_until_ns = 0
@@ -131,10 +137,11 @@ class SimRobot:
     def state(self) -> RobotState:
         return RobotState(
             connected=self._connected,
-            program_running=self._connected,
-            protective_stop=self._protective_stop,
-            emergency_stop=False,
+            program_running=self._connected and self._runtime_state == RUNTIME_STATE_PLAYING,
+            protective_stop=bool(self._safety_bits >> SafetyStatusBit.PROTECTIVE_STOPPED & 1),
+            emergency_stop=bool(self._safety_bits >> SafetyStatusBit.EMERGENCY_STOPPED & 1),
             moving=not self.motion_done(),
+            causes=decode_safety(self._robot_mode, self._safety_mode, self._safety_bits),
         )
 
     def drain_poses(self) -> list[PoseSample]:
@@ -164,8 +171,18 @@ class SimRobot:
 
     def trip_protective_stop(self) -> None:
         """Fault injection: the controller stops the arm where it is."""
+        self.trip("protective_stop")
+
+    def trip(self, stop: str) -> None:
+        """Fault injection: one of a UR's stops (`sim_backends.rtde_controller.STOPS`), as its controller
+        reports it; the arm stops where it is and the control script ends (a release does not restart it)."""
+        safety_mode, status_bits, robot_mode, program_after = STOPS[stop]
         self.stop(decel_m_s2=MAX_TOOL_ACCEL_M_S2)
-        self._protective_stop = True
+        self._safety_mode, self._safety_bits = int(safety_mode), status_bits
+        if robot_mode is not None:
+            self._robot_mode = robot_mode
+        if self._runtime_state == RUNTIME_STATE_PLAYING:
+            self._runtime_state = program_after
 
     # -- internals -------------------------------------------------------------------------------
     def _position_locked(self, t_ns: int) -> np.ndarray:
@@ -182,5 +199,8 @@ class SimRobot:
     def _require_ready(self) -> None:
         if not self._connected:
             raise RobotFault("sim robot: not connected")
-        if self._protective_stop:
-            raise RobotFault("sim robot: protective stop")
+        causes = self.state().causes
+        if causes:
+            raise RobotFault("sim robot: " + "; ".join(c.text for c in causes))
+        if self._runtime_state != RUNTIME_STATE_PLAYING:
+            raise RobotFault("sim robot: control script not running")

@@ -41,6 +41,8 @@ import traceback
 from collections.abc import Callable, Sequence
 from typing import Any, Final
 
+from drivers.robot.ur_safety import RobotMode, SafetyMode, SafetyStatusBit, bits
+
 RTDE_PORT: Final = 30004
 
 # Package types (ASCII letters, as in the RTDE guide)
@@ -162,10 +164,12 @@ _REGISTER = re.compile(r"(input|output)_(int|double|bit)_register_(\d+)")
 _REGISTER_TYPES: Final = {"int": "INT32", "double": "DOUBLE", "bit": "BOOL"}
 
 # Enumerations and bits the receive interface reads (RTDE guide / ur_rtde).
-ROBOT_MODE_RUNNING: Final = 7
-SAFETY_MODE_NORMAL: Final = 1
-SAFETY_MODE_PROTECTIVE_STOP: Final = 3
-SAFETY_MODE_ROBOT_EMERGENCY_STOP: Final = 7
+ROBOT_MODE_POWER_OFF: Final = int(RobotMode.POWER_OFF)
+ROBOT_MODE_IDLE: Final = int(RobotMode.IDLE)
+ROBOT_MODE_RUNNING: Final = int(RobotMode.RUNNING)
+SAFETY_MODE_NORMAL: Final = int(SafetyMode.NORMAL)
+SAFETY_MODE_PROTECTIVE_STOP: Final = int(SafetyMode.PROTECTIVE_STOP)
+SAFETY_MODE_ROBOT_EMERGENCY_STOP: Final = int(SafetyMode.ROBOT_EMERGENCY_STOP)
 RUNTIME_STATE_STOPPED: Final = 1
 RUNTIME_STATE_PLAYING: Final = 2
 RUNTIME_STATE_PAUSED: Final = 4
@@ -176,6 +180,37 @@ SAFETY_STATUS_NORMAL_MODE: Final = 1 << 0
 SAFETY_STATUS_PROTECTIVE_STOPPED: Final = 1 << 2
 SAFETY_STATUS_ROBOT_EMERGENCY_STOPPED: Final = 1 << 6
 SAFETY_STATUS_EMERGENCY_STOPPED: Final = 1 << 7
+_B = SafetyStatusBit
+
+# The stops a controller can be put in, as (safety mode, status bits, robot mode after it or None for
+# unchanged, what becomes of a playing program). An e-stop cuts the arm's power; a violation or a fault
+# does too once safety restarts. A safeguard stop holds the program and resumes it on reset; the others
+# end ur_rtde's control script (its runtime state shows PAUSED, and nothing resumes it).
+STOPS: Final[dict[str, tuple[int, int, int | None, int]]] = {
+    "protective_stop": (SafetyMode.PROTECTIVE_STOP, bits(_B.PROTECTIVE_STOPPED, _B.STOPPED_DUE_TO_SAFETY), None,
+                        RUNTIME_STATE_PAUSED),
+    "safeguard_stop": (SafetyMode.SAFEGUARD_STOP, bits(_B.SAFEGUARD_STOPPED, _B.STOPPED_DUE_TO_SAFETY), None,
+                       RUNTIME_STATE_PAUSED),
+    "emergency_stop_robot": (SafetyMode.ROBOT_EMERGENCY_STOP, bits(_B.ROBOT_EMERGENCY_STOPPED,
+                             _B.EMERGENCY_STOPPED, _B.STOPPED_DUE_TO_SAFETY), ROBOT_MODE_POWER_OFF,
+                             RUNTIME_STATE_PAUSED),
+    "emergency_stop_system": (SafetyMode.SYSTEM_EMERGENCY_STOP, bits(_B.SYSTEM_EMERGENCY_STOPPED,
+                              _B.EMERGENCY_STOPPED, _B.STOPPED_DUE_TO_SAFETY), ROBOT_MODE_POWER_OFF,
+                              RUNTIME_STATE_PAUSED),
+    "safety_violation": (SafetyMode.VIOLATION, bits(_B.VIOLATION, _B.STOPPED_DUE_TO_SAFETY), ROBOT_MODE_POWER_OFF,
+                         RUNTIME_STATE_STOPPED),
+    "safety_fault": (SafetyMode.FAULT, bits(_B.FAULT, _B.STOPPED_DUE_TO_SAFETY), ROBOT_MODE_POWER_OFF,
+                     RUNTIME_STATE_STOPPED),
+    "powered_off": (SafetyMode.NORMAL, bits(_B.NORMAL), ROBOT_MODE_POWER_OFF, RUNTIME_STATE_STOPPED),
+}
+PROTECTIVE_STOP_UNLOCK_DELAY_S: Final = 5.0  # a UR refuses to unlock a protective stop sooner
+_LOCAL_MODE_REPLY: Final = ("Command is not allowed due to safety reasons, please switch robot to Remote Control "
+                            "mode and reconnect to port 29999")
+# dashboard commands a controller in Local mode still answers (queries)
+_LOCAL_MODE_ALLOWED: Final = frozenset({
+    "PolyscopeVersion", "version", "get serial number", "get robot model", "is in remote control", "robotmode",
+    "safetymode", "safetystatus", "programState", "running", "get loaded program", "isProgramSaved", "quit",
+})
 
 # ur_rtde's control-script handshake (output_int_register_0) and the commands the sim tells apart
 SCRIPT_READY: Final = 1
@@ -267,16 +302,48 @@ class _Shared:
     def __init__(self, ctx: Any) -> None:
         self.stop = ctx.Event()
         self.ready = ctx.Event()
-        self.protective_stop = ctx.Value("b", 0, lock=False)
-        self.emergency_stop = ctx.Value("b", 0, lock=False)
+        # the controller's safety and program state; `safety` guards a transition (parent or dashboard)
+        self.safety = ctx.Lock()
+        self.safety_mode = ctx.Value("i", SAFETY_MODE_NORMAL, lock=False)
+        self.safety_bits = ctx.Value("I", SAFETY_STATUS_NORMAL_MODE, lock=False)
+        self.robot_mode = ctx.Value("i", ROBOT_MODE_RUNNING, lock=False)
+        self.runtime_state = ctx.Value("i", RUNTIME_STATE_PLAYING, lock=False)
+        self.stopped_at = ctx.Value("d", 0.0, lock=False)    # time.monotonic() of the last stop
+        self.unlock_delay_s = ctx.Value("d", PROTECTIVE_STOP_UNLOCK_DELAY_S, lock=False)
+        self.remote_control = ctx.Value("b", 1, lock=False)
         self.drop_generation = ctx.Value("i", 0)
         self.drop_done = ctx.Value("i", 0)  # the last generation whose connections the child closed
         self.connections = ctx.Value("i", 0)
         self.clients = ctx.Value("i", 0)
         self.packages_sent = ctx.Value("q", 0)
         self.recipe = ctx.Array("c", _RECIPE_BUFFER)
-        self.program_running = ctx.Value("b", 1, lock=False)
         self.scripts_received = ctx.Value("i", 0)
+
+    # -- transitions, from the parent (the test) or the child (the dashboard) --------------------
+
+    def trip(self, stop: str) -> None:
+        safety_mode, status_bits, robot_mode, program_after = STOPS[stop]
+        with self.safety:
+            self.safety_mode.value, self.safety_bits.value = int(safety_mode), status_bits
+            if robot_mode is not None:
+                self.robot_mode.value = robot_mode
+            if self.runtime_state.value == RUNTIME_STATE_PLAYING:
+                self.runtime_state.value = program_after
+            self.stopped_at.value = time.monotonic()
+
+    def clear_safety(self, *, resume: bool = False) -> None:
+        with self.safety:
+            self.safety_mode.value, self.safety_bits.value = SAFETY_MODE_NORMAL, SAFETY_STATUS_NORMAL_MODE
+            if resume and self.runtime_state.value == RUNTIME_STATE_PAUSED:
+                self.runtime_state.value = RUNTIME_STATE_PLAYING
+
+    def can_start_program(self) -> bool:
+        return bool(self.remote_control.value) and int(self.robot_mode.value) == ROBOT_MODE_RUNNING and int(
+            self.safety_mode.value) in (SafetyMode.NORMAL, SafetyMode.REDUCED)
+
+    @property
+    def playing(self) -> bool:
+        return int(self.runtime_state.value) == RUNTIME_STATE_PLAYING
 
 
 class _Recipe:
@@ -310,7 +377,7 @@ class _Controller:
         self.inputs: dict[str, Any] = {}
         # ur_rtde's control script, emulated: its handshake lives in output_int_register_0
         self.script_lock = threading.Lock()
-        self.script_state = SCRIPT_READY if shared.program_running.value else 0
+        self.script_state = SCRIPT_READY if shared.playing else 0
         self.reg_offset = 0
         self.async_operation_id = 0  # ur_rtde reads it from output_int_register_2, bits 24-30
 
@@ -378,26 +445,28 @@ class _Controller:
             self.shared.scripts_received.value += 1
         if not script.lstrip().startswith("def "):
             return  # `sec` programs run beside the main program
+        if not self.shared.can_start_program():
+            return  # in Local mode, in a stop, powered off or with brakes on a UR starts no program
         with self.script_lock:
-            self.shared.program_running.value = 1
+            self.shared.runtime_state.value = RUNTIME_STATE_PLAYING
             self.script_state = SCRIPT_READY if self._command() == 0 else SCRIPT_DONE_WITH_CMD
 
     def program_stopped(self) -> None:
         with self.script_lock:
-            self.shared.program_running.value = 0
+            self.shared.runtime_state.value = RUNTIME_STATE_STOPPED
             self.script_state = 0
 
     def inputs_changed(self) -> None:
         """The script's loop: take a command when ready, signal done, get ready again on NO_CMD."""
         with self.script_lock:
-            if not self.shared.program_running.value:
+            if not self.shared.playing:
                 return
             command = self._command()
             if command == SCRIPT_NO_CMD:
                 self.script_state = SCRIPT_READY
             elif self.script_state == SCRIPT_READY:
                 if command == SCRIPT_CMD_STOP_SCRIPT:
-                    self.shared.program_running.value = 0
+                    self.shared.runtime_state.value = RUNTIME_STATE_STOPPED
                     self.script_state = 0
                 elif command not in _SCRIPT_STREAMING_COMMANDS:
                     # motions complete at once: the sim does not move the arm for the control interface
@@ -416,9 +485,11 @@ class _Controller:
         return int(((time.monotonic() if now is None else now) - self.t0) / self.period_s)
 
     def values(self, names: list[str], timestamp_s: float) -> list[Any]:
-        protective = bool(self.shared.protective_stop.value)
-        emergency = bool(self.shared.emergency_stop.value)
-        stopped = protective or emergency
+        shared = self.shared
+        safety_mode, safety_bits = int(shared.safety_mode.value), int(shared.safety_bits.value)
+        robot_mode = int(shared.robot_mode.value)
+        runtime_state = int(shared.runtime_state.value)
+        stopped = safety_mode != SAFETY_MODE_NORMAL or robot_mode != ROBOT_MODE_RUNNING
         if stopped:
             if self.frozen_pose is None:
                 self.frozen_pose = tuple(float(v) for v in self.pose_fn(timestamp_s))
@@ -426,32 +497,23 @@ class _Controller:
         else:
             self.frozen_pose = None
             pose = tuple(float(v) for v in self.pose_fn(timestamp_s))
-        if emergency:
-            safety_mode = SAFETY_MODE_ROBOT_EMERGENCY_STOP
-            safety_bits = SAFETY_STATUS_ROBOT_EMERGENCY_STOPPED | SAFETY_STATUS_EMERGENCY_STOPPED
-        elif protective:
-            safety_mode, safety_bits = SAFETY_MODE_PROTECTIVE_STOP, SAFETY_STATUS_PROTECTIVE_STOPPED
-        else:
-            safety_mode, safety_bits = SAFETY_MODE_NORMAL, SAFETY_STATUS_NORMAL_MODE
-        running = bool(self.shared.program_running.value)
-        playing = running and not stopped
-        if stopped and running:
-            runtime_state = RUNTIME_STATE_PAUSED
-        else:
-            runtime_state = RUNTIME_STATE_PLAYING if running else RUNTIME_STATE_STOPPED
+        playing = runtime_state == RUNTIME_STATE_PLAYING
+        powered = robot_mode in (ROBOT_MODE_IDLE, ROBOT_MODE_RUNNING, int(RobotMode.POWER_ON))
         special: dict[str, Any] = {
             "timestamp": timestamp_s,
             "actual_TCP_pose": pose,
             "target_TCP_pose": pose,
             "actual_q": _DEFAULT_JOINTS,
             "target_q": _DEFAULT_JOINTS,
-            "robot_mode": ROBOT_MODE_RUNNING,
+            "robot_mode": robot_mode,
             "joint_mode": (JOINT_MODE_RUNNING,) * 6,
             "safety_mode": safety_mode,
             "safety_status": safety_mode,
             "runtime_state": runtime_state,
-            "robot_status_bits": ROBOT_STATUS_POWER_ON | (ROBOT_STATUS_PROGRAM_RUNNING if playing else 0),
-            f"output_int_register_{self.reg_offset}": self.script_state,
+            "robot_status_bits": (ROBOT_STATUS_POWER_ON if powered else 0)
+            | (ROBOT_STATUS_PROGRAM_RUNNING if playing else 0),
+            # an ended script no longer answers its register handshake
+            f"output_int_register_{self.reg_offset}": self.script_state if playing else 0,
             f"output_int_register_{self.reg_offset + 1}": 1,  # the script's "is steady": the arm never moves
             f"output_int_register_{self.reg_offset + 2}": self.async_operation_id << 24,
             "safety_status_bits": safety_bits,
@@ -713,27 +775,48 @@ class _DashboardSession(_LineSession):
     def _reply(self, command: str) -> str:
         ctl = self.controller
         shared = ctl.shared
-        running = bool(shared.program_running.value)
+        running = shared.playing
         major, minor, bugfix, build = ctl.version
-        if shared.emergency_stop.value:
-            safety = "ROBOT_EMERGENCY_STOP"
-        elif shared.protective_stop.value:
-            safety = "PROTECTIVE_STOP"
-        else:
-            safety = "NORMAL"
+        safety = SafetyMode(shared.safety_mode.value).name
+        if safety == "UNDEFINED_SAFETY_MODE":
+            safety = "UNDEFINED"
+        remote = bool(shared.remote_control.value)
+        if not remote and command not in _LOCAL_MODE_ALLOWED:
+            return _LOCAL_MODE_REPLY
         if command == "stop":
             ctl.program_stopped()
             return "Stopped"
         if command == "unlock protective stop":
-            shared.protective_stop.value = 0
+            if shared.safety_mode.value != SAFETY_MODE_PROTECTIVE_STOP:
+                return "Cannot unlock protective stop, robot is not in protective stop"
+            if time.monotonic() - shared.stopped_at.value < shared.unlock_delay_s.value:
+                return ("Cannot unlock protective stop until 5s after occurrence. Always inspect cause of protective "
+                        "stop before unlocking")
+            shared.clear_safety()
             return "Protective stop releasing"
+        if command == "restart safety":
+            if shared.safety_mode.value in (SafetyMode.VIOLATION, SafetyMode.FAULT):
+                shared.clear_safety()
+                shared.robot_mode.value = ROBOT_MODE_POWER_OFF
+            return "Restarting safety"
+        if command == "power on":
+            if shared.safety_mode.value == SAFETY_MODE_NORMAL and shared.robot_mode.value == ROBOT_MODE_POWER_OFF:
+                shared.robot_mode.value = ROBOT_MODE_IDLE
+            return "Powering on"
+        if command == "brake release":
+            if shared.safety_mode.value == SAFETY_MODE_NORMAL and shared.robot_mode.value == ROBOT_MODE_IDLE:
+                shared.robot_mode.value = ROBOT_MODE_RUNNING
+            return "Brake releasing"
+        if command == "power off":
+            shared.trip("powered_off")
+            return "Powering off"
         fixed = {
             "PolyscopeVersion": f"URSoftware {major}.{minor}.{bugfix}.{build} (Jan 01 2024)",
             "version": f"Version: {major}.{minor}.{bugfix}.{build}",
             "get serial number": "20235500001",
             "get robot model": "UR5",
-            "is in remote control": "true",
-            "robotmode": "Robotmode: RUNNING",
+            "is in remote control": str(remote).lower(),
+            "robotmode": f"Robotmode: {RobotMode(shared.robot_mode.value).name}",
             "safetymode": f"Safetymode: {safety}",
             "safetystatus": f"Safetystatus: {safety}",
             "programState": "PLAYING rtde_control" if running else "STOPPED <unnamed>",
@@ -742,9 +825,6 @@ class _DashboardSession(_LineSession):
             "isProgramSaved": "true <unnamed>",
             "play": "Starting program",
             "pause": "Pausing program",
-            "power on": "Powering on",
-            "power off": "Powering off",
-            "brake release": "Brake releasing",
             "close popup": "closing popup",
             "close safety popup": "closing safety popup",
             "quit": "Disconnected",
@@ -849,6 +929,8 @@ class SimRTDEController:
         controller_version: tuple[int, int, int, int] = (5, 15, 0, 0),
         control_ports: bool = True,
         program_running: bool = True,
+        remote_control: bool = True,
+        unlock_delay_s: float = PROTECTIVE_STOP_UNLOCK_DELAY_S,
     ) -> None:
         if not (0.0 < frequency_hz <= 500.0):
             raise ValueError(f"frequency_hz = {frequency_hz}: allowed range is (0, 500] Hz")
@@ -859,7 +941,9 @@ class SimRTDEController:
         self._pose_fn: PoseFn = pose_fn or (lambda _t: DEFAULT_POSE)
         self._ctx = multiprocessing.get_context("fork")
         self._shared = _Shared(self._ctx)
-        self._shared.program_running.value = int(program_running)
+        self._shared.runtime_state.value = RUNTIME_STATE_PLAYING if program_running else RUNTIME_STATE_STOPPED
+        self._shared.remote_control.value = int(remote_control)
+        self._shared.unlock_delay_s.value = float(unlock_delay_s)
         self.ports: tuple[int, ...] = (RTDE_PORT, DASHBOARD_PORT, *SCRIPT_PORTS) if control_ports else (RTDE_PORT,)
         # Start a little after zero: a zero timestamp reads as "no package yet" to clients.
         self._t0 = time.monotonic() - 1.0
@@ -944,13 +1028,60 @@ class SimRTDEController:
         while self.running and self._shared.drop_done.value < generation and time.monotonic() < deadline:
             time.sleep(_POLL_S / 2)
 
+    def trip(self, stop: str) -> None:
+        """Put the controller in one of `STOPS`, as a real one reports it: the safety mode and status
+        bits, the robot mode (an e-stop cuts the arm's power) and the program (the control script ends:
+        PAUSED, and nothing but a new upload plays again). The arm holds its pose."""
+        if stop not in STOPS:
+            raise ValueError(f"stop = {stop!r}: allowed: {', '.join(STOPS)}")
+        self._shared.trip(stop)
+
+    def release_protective_stop(self) -> None:
+        """What 'Enable robot' on the pendant does (no 5 s wait): safety NORMAL; the script stays ended."""
+        if self._shared.safety_mode.value == SAFETY_MODE_PROTECTIVE_STOP:
+            self._shared.clear_safety()
+
+    def release_safeguard(self) -> None:
+        """The safeguard input closes and is reset: a safeguard stop holds the program, which resumes."""
+        if self._shared.safety_mode.value in (SafetyMode.SAFEGUARD_STOP, SafetyMode.AUTOMATIC_MODE_SAFEGUARD_STOP):
+            self._shared.clear_safety(resume=True)
+
+    def release_emergency_stop(self) -> None:
+        """The e-stop button is released: safety NORMAL, but the arm stays powered off and the script ended."""
+        if self._shared.safety_mode.value in (SafetyMode.ROBOT_EMERGENCY_STOP, SafetyMode.SYSTEM_EMERGENCY_STOP):
+            self._shared.clear_safety()
+            self._shared.runtime_state.value = RUNTIME_STATE_STOPPED
+
+    def set_remote_control(self, remote: bool) -> None:
+        """The pendant's Local/Remote switch; in Local mode the dashboard refuses commands and no program
+        sent to the script ports starts (PolyScope >= 5.6)."""
+        self._shared.remote_control.value = int(bool(remote))
+
     def set_protective_stop(self, stopped: bool) -> None:
-        """Safety mode PROTECTIVE_STOP and status bit 2; the program pauses and the arm holds its pose."""
-        self._shared.protective_stop.value = int(bool(stopped))
+        """A protective stop (True), or its release from the pendant (False)."""
+        if stopped:
+            self.trip("protective_stop")
+        else:
+            self.release_protective_stop()
 
     def set_emergency_stop(self, stopped: bool) -> None:
-        """Safety mode ROBOT_EMERGENCY_STOP and status bits 6 and 7."""
-        self._shared.emergency_stop.value = int(bool(stopped))
+        """The pendant's e-stop pressed (True) or released (False; the arm then stays powered off)."""
+        if stopped:
+            self.trip("emergency_stop_robot")
+        else:
+            self.release_emergency_stop()
+
+    @property
+    def robot_mode(self) -> int:
+        return int(self._shared.robot_mode.value)
+
+    @property
+    def safety_mode(self) -> int:
+        return int(self._shared.safety_mode.value)
+
+    @property
+    def runtime_state(self) -> int:
+        return int(self._shared.runtime_state.value)
 
     # -- what happened -----------------------------------------------------------------------
 
@@ -972,7 +1103,7 @@ class SimRTDEController:
     @property
     def program_running(self) -> bool:
         """Whether a program (ur_rtde's control script, once uploaded) is running."""
-        return bool(self._shared.program_running.value)
+        return bool(self._shared.playing)
 
     @property
     def scripts_received(self) -> int:

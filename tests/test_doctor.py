@@ -18,7 +18,7 @@ def test_sim_rig_is_ready():
     text = " ".join(result.output.split())
     for device in ("robot", "laser", "trigger", "scanner"):
         assert device in text
-    assert "no " not in text.replace("│", " ").split("detail", 1)[1].split("clock synchronised")[0]
+    assert text.count("│ ready │") == 4, text
     assert "interlock closed" in text and "clock synchronised" in text
 
 
@@ -33,5 +33,5 @@ def test_unreachable_real_rig_is_reported(tmp_path):
     result = CliRunner().invoke(app, ["doctor", "--rig", str(path)], env={"COLUMNS": "400"})
     assert result.exit_code == 1, result.output
     text = " ".join(result.output.split())
-    assert text.count(" no ") >= 4 or text.count("│ no") >= 4, text
+    assert text.count("│ absent │") == 4, text
     assert "127.0.0.1" in text and "no-such-tty" in text

@@ -59,7 +59,7 @@ def assert_safe_abort(result, rec, cause_part: str) -> None:
         ({"kind": "laser_fault", "at_s": 1.0}, "LaserFault"),
         ({"kind": "laser_fault", "at_s": 1.0, "interlock": True}, "interlock open"),
         ({"kind": "laser_serial_timeout", "at_s": 1.0}, "DeviceTimeout"),
-        ({"kind": "robot_protective_stop", "at_s": 1.0}, "protective_stop=True"),
+        ({"kind": "robot_protective_stop", "at_s": 1.0}, "protective stop: the arm met"),
         ({"kind": "robot_pose_stall", "at_s": 1.0, "duration_s": 0.3}, "pose stream stalled"),
         ({"kind": "scanner_disconnect", "at_s": 1.0, "duration_s": 4.0}, "no frame from the scanner"),
     ],
