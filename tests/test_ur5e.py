@@ -102,6 +102,11 @@ class FakeReceive:
         with self.lock:
             return list(self.pose)
 
+    tcp_speed = (0.0,) * 6
+
+    def getActualTCPSpeed(self) -> list[float]:
+        return list(self.tcp_speed)
+
     def isProtectiveStopped(self) -> bool:
         self.status_reads += 1
         return self.protective
@@ -618,8 +623,10 @@ def test_move_linear_async_and_motion_done(rig: Rig) -> None:
     rig.robot.move_linear(START, 0.02, 0.3, asynchronous=True)
     assert rig.ctrl.calls[-1] == ("moveL", (list(START), 0.02, 0.3, True))
     assert not rig.robot.motion_done()
+    rig.rx.tcp_speed = (0.02, 0.0, 0.0, 0.0, 0.0, 0.0)  # the arm is measured moving
     assert rig.robot.state().moving
     rig.ctrl.progress, rig.ctrl.steady = -2, True  # the controller's move thread finished
+    rig.rx.tcp_speed = (0.00005, 0.0, 0.0, 0.0, 0.0, 0.0)
     assert rig.robot.motion_done()
     assert not rig.robot.state().moving
 

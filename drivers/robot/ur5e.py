@@ -75,6 +75,7 @@ DEFAULT_CONNECT_TIMEOUT_S = 3.0   # connect + first reply of the controller, unl
 _RUNTIME_STATE_PLAYING = 2        # RTDE runtime_state: ur_rtde's isProgramRunning()
 _RUNTIME_STATE_NAMES = {0: "STOPPING", 1: "STOPPED", 2: "PLAYING", 3: "PAUSING", 4: "PAUSED", 5: "RESUMING"}
 _SCRIPT_POLL_S = 0.02
+_MOVING_SPEED_M_S = 1e-4          # a tool slower than 0.1 mm/s counts as still (encoder noise)
 _REMOTE_CONTROL_ACTION = ("on the pendant tap the Local/Remote icon at the top right and choose Remote Control "
                           "(if it is missing, enable it first under Settings > System > Remote Control)")
 _PROBE_TIMEOUT_S = 0.2            # TCP probe of the RTDE port before each reconnect attempt
@@ -127,6 +128,8 @@ class RtdeReceive(Protocol):
     def getTimestamp(self) -> float: ...
 
     def getActualTCPPose(self) -> list[float]: ...
+
+    def getActualTCPSpeed(self) -> list[float]: ...
 
     def isProtectiveStopped(self) -> bool: ...
 
@@ -774,13 +777,20 @@ class UR5eRobot:
         # but the stream is not yet usable.
         connected = (self._link_up and bool(_ask(receive.isConnected, False))
                      and bool(_ask(control.isConnected, False)))
+        causes = self._causes(receive)
+        program_running = bool(_ask(control.isProgramRunning, False))
+        # From the measured tool speed, not isSteady(): that is a command to the control script, and
+        # one sent just as a stop ends the script waits for ur_rtde's own timeout (seconds) for its reply.
+        speed = _ask(receive.getActualTCPSpeed, None)
+        moving = (isinstance(speed, Sequence) and len(speed) >= 3
+                  and math.dist(speed[:3], (0.0, 0.0, 0.0)) > _MOVING_SPEED_M_S)
         return RobotState(
             connected=connected,
-            program_running=bool(_ask(control.isProgramRunning, False)),
+            program_running=program_running,
             protective_stop=bool(_ask(receive.isProtectiveStopped, False)),
             emergency_stop=bool(_ask(receive.isEmergencyStopped, False)),
-            moving=not bool(_ask(control.isSteady, True)),
-            causes=self._causes(receive),
+            moving=moving,
+            causes=causes,
         )
 
     # -- helpers -----------------------------------------------------------------------------
