@@ -248,14 +248,18 @@ def test_connect_refuses_an_arm_in_a_stop_and_the_next_connect_uploads_the_scrip
 
 
 def test_local_mode_is_refused_with_what_to_do_on_the_pendant(controller: Any) -> None:
-    ctl = controller(2, remote_control=False)
+    ctl = controller(2, remote_control=False, program_running=False)
+    with socket.create_connection((ctl.host, 30003), timeout=2.0) as sock:  # a program sent in Local mode
+        sock.sendall(b"def hil_probe():\n  textmsg(1)\nend\n")
+    assert wait_for(lambda: ctl.scripts_received == 1)
+    assert not ctl.program_running
     assert dashboard(ctl.host, "is in remote control", "power on") == [
         "false", "Command is not allowed due to safety reasons, please switch robot to Remote Control mode and "
         "reconnect to port 29999"]
     ur = UR5eRobot(ctl.host, WallClock(), 500.0)
     with pytest.raises(DeviceError, match=r"Local mode.*Remote Control"):
         ur.connect()
-    assert not ctl.program_running  # no program starts in Local mode
+    assert ctl.scripts_received == 1  # refused before ur_rtde sent its script
     ctl.set_remote_control(True)
     try:
         ur.connect()
