@@ -24,6 +24,7 @@ from sim_backends.settings import LaserSerialTimeoutFault as LaserSerialTimeoutF
 from sim_backends.settings import PoseConfig as PoseConfig
 from sim_backends.settings import RobotPoseStallFault as RobotPoseStallFault
 from sim_backends.settings import RobotProtectiveStopFault as RobotProtectiveStopFault
+from sim_backends.settings import RobotSafetyStopFault as RobotSafetyStopFault
 from sim_backends.settings import ScannerCorruptFrameFault as ScannerCorruptFrameFault
 from sim_backends.settings import ScannerDisconnectFault as ScannerDisconnectFault
 from sim_backends.settings import SimFault as SimFault
@@ -205,6 +206,21 @@ class RealScannerConfig(_Model):
     port: int = Field(..., ge=1, le=65535)
 
 
+class DeviceDeadlines(_Model):
+    """How long each device may take to accept a connection and give its first answer.
+
+    A device past its deadline is "not answering": `hil doctor` says so and `hil run` ends with
+    exit 1 before anything moves or emits. The laser's own replies time out as its dialect file
+    says (`reply_timeout_s`); `laser_s` bounds the whole of `hil doctor`'s laser check.
+    """
+
+    robot_s: float = Field(3.0, gt=0, le=60, description="UR controller: TCP connect and the RTDE handshake's "
+                           "reply, then the first data package")
+    laser_s: float = Field(5.0, gt=0, le=120, description="hil doctor's laser check: open, identify, status")
+    trigger_s: float = Field(1.0, gt=0, le=60, description="trigger box: the reply to each SYNC? at connect")
+    scanner_s: float = Field(2.0, gt=0, le=60, description="Vantage host: TCP connect")
+
+
 class Rig(_Model):
     name: str
     kind: Literal["sim", "real"]
@@ -218,6 +234,7 @@ class Rig(_Model):
     laser: RealLaserConfig | None = None
     trigger: TriggerConfig | None = None
     scanner: RealScannerConfig | None = None
+    deadlines: DeviceDeadlines = DeviceDeadlines()
 
     @model_validator(mode="after")
     def _check(self) -> Rig:

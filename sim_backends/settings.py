@@ -102,6 +102,15 @@ class RobotProtectiveStopFault(_Fault):
     kind: Literal["robot_protective_stop"]
 
 
+RobotStopKind = Literal["protective_stop", "safeguard_stop", "emergency_stop_robot", "emergency_stop_system",
+                        "safety_violation", "safety_fault", "powered_off"]
+
+
+class RobotSafetyStopFault(_Fault):
+    kind: Literal["robot_safety_stop"]
+    stop: RobotStopKind = Field("protective_stop", description="which of a UR's stops the controller reports")
+
+
 class RobotPoseStallFault(_Fault):
     kind: Literal["robot_pose_stall"]
     duration_s: float = Field(0.2, gt=0, le=600)
@@ -109,7 +118,7 @@ class RobotPoseStallFault(_Fault):
 
 SimFault = Annotated[
     ScannerDisconnectFault | ScannerCorruptFrameFault | FrameDropFault | LaserSerialTimeoutFault
-    | LaserFaultFault | RobotProtectiveStopFault | RobotPoseStallFault,
+    | LaserFaultFault | RobotProtectiveStopFault | RobotSafetyStopFault | RobotPoseStallFault,
     Field(discriminator="kind"),
 ]
 
