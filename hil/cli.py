@@ -255,6 +255,35 @@ def doctor(
     raise typer.Exit(EXIT_OK if all(c.ready for c in checks) else EXIT_FAILED)
 
 
+@app.command("laser-console")
+def laser_console(
+    rig_path: Annotated[Path | None, typer.Option("--rig", help="rig YAML whose laser port and dialect to use "
+                                                  "(default: the shipped sim rig, a simulated laser)")] = None,
+    record: Annotated[Path | None, typer.Option(help="write the session as a transcript (JSON Lines) that replays "
+                                                "as a test of the dialect and the driver")] = None,
+    allow_emission: Annotated[bool, typer.Option("--allow-emission", help="also send settings, emission commands "
+                                                 "and lines the dialect does not know")] = False,
+) -> None:
+    """A line console to the laser's serial port: queries only unless --allow-emission; Q-switch off at the end."""
+    from drivers.laser.dialect import DialectError
+    from hil.laser_console import laser_port_for, run_session
+
+    rig_file = rig_path or DEFAULT_SIM_RIG
+    try:
+        rig = load_rig(rig_file)
+    except ConfigError as exc:
+        raise _bad_input(str(exc)) from None
+    if record is not None and (record.is_dir() or not record.parent.is_dir()):
+        raise _bad_input(f"--record {record}: not a file in an existing folder")
+    try:
+        with laser_port_for(rig) as target:
+            code = run_session(target, rig, record, allow_emission, sys.stdin, echo=typer.echo,
+                               note=lambda text: err_console.print(text, highlight=False))
+    except DialectError as exc:
+        raise _bad_input(str(exc)) from None
+    raise typer.Exit(code)
+
+
 @app.command()
 def dataset(
     out: Annotated[Path, typer.Option(help="dataset folder to write (manifest.json + .npz shards)")],

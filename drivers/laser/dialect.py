@@ -57,6 +57,29 @@ COMMAND_PARAMS: dict[str, frozenset[str]] = {
     "clear_fault": frozenset(),
 }
 
+CommandEffect = Literal["query", "safe", "setting", "emission"]
+
+# What each command does to the laser, by its role in the driver: a lab's edit of the table
+# changes the bytes, never what a command is for, so this is not in the table. `query` reads,
+# `safe` moves toward no light (Q-switch off, lamp off), `setting` changes the laser's state
+# without light, `emission` starts the flash lamp or the Q-switch. The laser console sends only
+# queries and safe commands unless the operator allows emission.
+COMMAND_EFFECTS: dict[str, CommandEffect] = {
+    "identify": "query",
+    "status": "query",
+    "set_wavelength": "setting",
+    "get_wavelength": "query",
+    "set_prf": "setting",
+    "get_prf": "query",
+    "arm": "emission",
+    "disarm": "safe",
+    "start_emission": "emission",
+    "stop_emission": "safe",
+    "energy": "query",
+    "fault": "query",
+    "clear_fault": "setting",
+}
+
 CommandName = Literal[
     "identify",
     "status",

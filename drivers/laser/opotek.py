@@ -88,8 +88,12 @@ class OpotekLaser:
 
     # -- connection -------------------------------------------------------------------------
 
-    def connect(self) -> None:
-        """Open the port and leave the laser in a known, non-emitting state at its internal PRF."""
+    def connect(self, *, handshake: bool = True) -> None:
+        """Open the port and leave the laser in a known, non-emitting state at its internal PRF.
+
+        `handshake=False` only opens the port and sends nothing, for a console or a transcript
+        replay that must send exactly the commands it is given.
+        """
         with self._lock:
             if self._port is not None:
                 return
@@ -106,6 +110,8 @@ class OpotekLaser:
                 )
             except (OSError, ValueError) as exc:
                 raise DeviceError(f"laser on {self.port_name}: cannot open the port: {exc}") from exc
+            if not handshake:
+                return
             try:
                 self.identify()
                 self.stop_emission()
@@ -242,6 +248,11 @@ class OpotekLaser:
         """Clear a latched fault; the laser refuses (LaserFault) while its cause persists."""
         with self._lock:
             self._transact("clear_fault")
+
+    def command(self, name: str, **params: float) -> Reply:
+        """One command of the dialect and its reply, as the table describes it: no state checks
+        and no follow-up queries. Error replies raise `LaserFault`; for consoles and replays."""
+        return self._transact(name, **params)
 
     # -- wire -------------------------------------------------------------------------------
 
