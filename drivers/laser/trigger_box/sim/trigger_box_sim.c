@@ -2,7 +2,7 @@
  * The trigger box firmware in simavr, its UART on a pseudo-terminal and the laser's sync on ICP1.
  *
  *   trigger_box_sim FIRMWARE.elf [--period-us P] [--width-us W] [--ring-us R] [--edges N]
- *                   [--start-now] [--max-wall-s S]
+ *                   [--start-now] [--max-wall-s S] [--wrap-sweep-cycles C] [--fast]
  *
  * Prints "pty <path>" on stdout once the serial port is there: the host driver opens that path as
  * it would the board's /dev/ttyACM0. The sync edges (a W us high pulse every P us on PB0) start one
@@ -11,6 +11,11 @@
  * The edges are scheduled on simulated cycles, so their spacing is exact; simavr paces simulated
  * time to the wall clock while the firmware sleeps, so the host sees them at 10 Hz as on the rig.
  * SIGTERM or SIGINT ends it; so does the parent's death, and --max-wall-s (default 120).
+ *
+ * --wrap-sweep-cycles C places the edges around the firmware's Timer1 wrap, where a capture and an
+ * overflow race: the first edge C cycles before a wrap, then one every three timer periods (the
+ * firmware's clk/8: 524288 cycles a period) plus 2 cycles, so the edges walk across the wrap 2
+ * cycles at a time (--period-us is then ignored). --fast runs as fast as simavr can, not paced.
  */
 
 #define _GNU_SOURCE
@@ -36,6 +41,8 @@
 
 #define F_CPU_HZ 16000000u
 #define POLL_US 200u /* how often the pty is read: 2 bytes' time at 115200 baud */
+#define TIMER1_PERIOD_CYCLES (65536u * 8u) /* the firmware runs Timer1 at clk/8 */
+#define TCNT1L_ADDR 0x84
 
 static volatile sig_atomic_t start_requested;
 static volatile sig_atomic_t stop_requested;
@@ -55,6 +62,7 @@ static struct {
     uint64_t edges_wanted, edges_driven;
     int edges_started;
     int phase;
+    avr_cycle_count_t wrap_sweep_cycles;
     struct timespec started;
     double max_wall_s;
 } sim;
@@ -153,6 +161,30 @@ static avr_cycle_count_t edge_timer(avr_t *avr, avr_cycle_count_t when, void *pa
     }
 }
 
+/* Timer1's count now, read through the timer's own register handler as the firmware would. */
+static uint16_t timer1_count(avr_t *avr)
+{
+    avr->io[AVR_DATA_TO_IO(TCNT1L_ADDR)].r.c(avr, TCNT1L_ADDR, avr->io[AVR_DATA_TO_IO(TCNT1L_ADDR)].r.param);
+    return (uint16_t)(avr->data[TCNT1L_ADDR] | (avr->data[TCNT1L_ADDR + 1] << 8));
+}
+
+/* Cycles from now to the first edge: one period, or C cycles before a wrap a few periods on
+ * (to within the 8 cycles of one tick). */
+static avr_cycle_count_t first_edge_in(avr_t *avr)
+{
+    if (sim.wrap_sweep_cycles == 0) {
+        return sim.period_cycles;
+    }
+    avr_cycle_count_t to_wrap = (avr_cycle_count_t)(65536u - timer1_count(avr)) * 8u;
+    return to_wrap + 2u * TIMER1_PERIOD_CYCLES - sim.wrap_sweep_cycles;
+}
+
+static void no_pacing(avr_t *avr, avr_cycle_count_t how_long)
+{
+    (void)avr;
+    (void)how_long;
+}
+
 static avr_cycle_count_t poll_timer(avr_t *avr, avr_cycle_count_t when, void *param)
 {
     (void)param;
@@ -169,7 +201,7 @@ static avr_cycle_count_t poll_timer(avr_t *avr, avr_cycle_count_t when, void *pa
     flush_tx();
     if (start_requested && !sim.edges_started) {
         sim.edges_started = 1;
-        avr_cycle_timer_register(avr, sim.period_cycles, edge_timer, NULL);
+        avr_cycle_timer_register(avr, first_edge_in(avr), edge_timer, NULL);
     }
     return when + avr_usec_to_cycles(avr, POLL_US);
 }
@@ -208,11 +240,16 @@ static long long number_arg(const char *flag, const char *text)
 int main(int argc, char **argv)
 {
     const char *firmware_path = NULL;
-    long long period_us = 100000, width_us = 10, ring_us = 0, edges = 0, max_wall_s = 120;
-    int start_now = 0;
+    long long period_us = 100000, width_us = 10, ring_us = 0, edges = 0, max_wall_s = 120, wrap_sweep = 0;
+    int start_now = 0, fast = 0;
     for (int i = 1; i < argc; i++) {
         if (strcmp(argv[i], "--start-now") == 0) {
             start_now = 1;
+        } else if (strcmp(argv[i], "--fast") == 0) {
+            fast = 1;
+        } else if (i + 1 < argc && strcmp(argv[i], "--wrap-sweep-cycles") == 0) {
+            wrap_sweep = number_arg(argv[i], argv[i + 1]);
+            i++;
         } else if (i + 1 < argc && strcmp(argv[i], "--period-us") == 0) {
             period_us = number_arg(argv[i], argv[i + 1]);
             i++;
@@ -232,7 +269,7 @@ int main(int argc, char **argv)
             firmware_path = argv[i];
         } else {
             fprintf(stderr, "usage: %s FIRMWARE.elf [--period-us P] [--width-us W] [--ring-us R] [--edges N] "
-                            "[--start-now] [--max-wall-s S]\n", argv[0]);
+                            "[--start-now] [--max-wall-s S] [--wrap-sweep-cycles C] [--fast]\n", argv[0]);
             return 2;
         }
     }
@@ -284,6 +321,17 @@ int main(int argc, char **argv)
         return 1;
     }
     sim.period_cycles = avr_usec_to_cycles(avr, (uint32_t)period_us);
+    if (wrap_sweep != 0) {
+        if (wrap_sweep >= (long long)TIMER1_PERIOD_CYCLES) {
+            fprintf(stderr, "trigger_box_sim: --wrap-sweep-cycles must be under one timer period\n");
+            return 2;
+        }
+        sim.wrap_sweep_cycles = (avr_cycle_count_t)wrap_sweep;
+        sim.period_cycles = 3u * TIMER1_PERIOD_CYCLES + 2u;
+    }
+    if (fast) {
+        avr->sleep = no_pacing;
+    }
     sim.width_cycles = avr_usec_to_cycles(avr, (uint32_t)width_us);
     sim.ring_cycles = avr_usec_to_cycles(avr, (uint32_t)ring_us);
     sim.edges_wanted = (uint64_t)edges;
