@@ -6,7 +6,8 @@ USB serial port, and the harness drives the laser's sync on ICP1 at 10 Hz on sim
 each pulse followed by a ringing glitch the firmware must not count. simavr paces simulated time
 to the wall clock while the firmware sleeps, so the driver's clock sync sees a real 10 Hz box.
 
-Needs Debian's gcc-avr, avr-libc, simavr and libsimavr-dev, and make and a C compiler (CI installs them).
+Needs Debian's gcc-avr, avr-libc, simavr and libsimavr-dev, and make and a C compiler; skipped where
+they are missing, except with HIL_CI=1 (as in CI), where their absence fails.
 """
 
 from __future__ import annotations
@@ -41,11 +42,12 @@ def _missing_tools() -> list[str]:
     return missing
 
 
-pytestmark = pytest.mark.skipif(
-    bool(_missing_tools()),
-    reason="the trigger box test needs the AVR toolchain and simavr: missing " + ", ".join(_missing_tools())
-    + "; apt-get install gcc-avr avr-libc simavr libsimavr-dev",
-)
+_MISSING = _missing_tools()
+_WHY = ("the trigger box test needs the AVR toolchain and simavr: missing " + ", ".join(_MISSING)
+        + "; apt-get install gcc-avr avr-libc simavr libsimavr-dev")
+if _MISSING and os.environ.get("HIL_CI") == "1":  # CI must run it, not skip it
+    pytest.fail(_WHY, pytrace=False)
+pytestmark = pytest.mark.skipif(bool(_MISSING), reason=_WHY)
 
 
 @pytest.fixture(scope="module")
