@@ -118,8 +118,6 @@ def test_drivers_import_nothing_of_the_layers_above():
     assert violations("drivers", ("sim_backends", "calibration", "hil")) == []
 
 
-@pytest.mark.xfail(strict=True, reason="sim_backends reads its settings from hil.config (world.py, faults.py, "
-                   "rig.py); the sim settings move to sim_backends/settings.py on another branch")
 def test_sim_backends_import_nothing_of_hil():
     assert violations("sim_backends", ("hil", "calibration")) == []
 
