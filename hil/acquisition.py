@@ -112,6 +112,7 @@ class Acquisition:
         self._last_frame_counter: int | None = None
         self._pending_pulses: list[LaserPulse] = []
         self._robot_causes_reported: set[str] = set()
+        self.interrupted = False  # the operator stopped the run (SIGINT, SIGTERM): they want the prompt back
 
     # -- set-up ----------------------------------------------------------------------------------
     def write_header(self, context: RunContext, probe_in_base: RigidTransform) -> None:
@@ -261,8 +262,10 @@ class Acquisition:
             body()
         except KeyboardInterrupt:
             cause = "interrupted by the operator (Ctrl-C)"
+            self.interrupted = True
         except OperatorInterrupt as exc:
             cause = f"interrupted by the operator ({exc})"
+            self.interrupted = True
         except (DeviceError, RunAborted, ValueError) as exc:
             cause = f"{type(exc).__name__}: {exc}"
             self.report_robot_safety()  # a refused command names no cause; the controller does

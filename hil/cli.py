@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -73,7 +74,22 @@ def run(
     _abort_on_signals()
     result = execute_run(prepared, console=None if quiet else console)
     _print_summary(result.report, result.out_dir, result.cause, result.wall_s)
+    if result.interrupted:
+        _exit_now(EXIT_FAILED)
     raise typer.Exit(EXIT_FAILED if result.cause else EXIT_OK)
+
+
+def _exit_now(code: int) -> None:
+    """End the process at once, for an operator who pressed Ctrl-C and wants the prompt back.
+
+    By now the devices are safe and released, the recording and report.json are closed on disk and
+    the summary is printed; what is left is the interpreter's own shutdown, which with torch loaded
+    takes seconds (tearing down its modules), and does nothing a finished run needs.
+    """
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def _abort_on_signals() -> None:
@@ -107,6 +123,8 @@ def _print_summary(report: dict[str, Any], out_dir: Path, cause: str | None, wal
     for axis in ("lateral", "axial"):
         if f"truth_mae_{axis}_mm" in report:
             rows.append((f"truth MAE {axis}", f"{report[f'truth_mae_{axis}_mm']:.3f} mm"))
+    if report.get("rerun_deferred"):
+        rows.append(("rerun", f"not written (interrupted): {report['rerun_deferred']}"))
     rows.append(("wall time", f"{wall_s:.1f} s"))
     rows.append(("outcome", f"[red]aborted: {cause}[/]" if cause else "[green]complete[/]"))
     for k, v in rows:

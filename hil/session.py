@@ -59,6 +59,7 @@ class RunResult:
     report: dict[str, Any]
     stats: RunStats
     wall_s: float
+    interrupted: bool = False   # the operator stopped it; work that can wait was left for later
 
 
 def prepare_run(req: RunRequest) -> PreparedRun:
@@ -135,15 +136,19 @@ def execute_run(prep: PreparedRun, console: Console | None = None,
         "detect_ms_median": _median_ms(runner.stats.detect_s),
     })
     # -- Rerun recording beside the closed MCAP (hil/rerun_log.py); a failure is noted, never fatal --
-    try:
-        from hil.rerun_log import write_rrd_beside
-    except ImportError as exc:  # rerun-sdk missing: the MCAP is the recording of record
-        report.update({"rerun_recording": None, "rerun_error": f"rerun-sdk not importable: {exc}"})
+    interrupted = runner.acq.interrupted
+    if interrupted:  # the operator wants the prompt back: `hil view` converts the MCAP when it is opened
+        report.update({"rerun_recording": None, "rerun_deferred": f"hil view {req.out_dir} converts the recording"})
     else:
-        report.update(write_rrd_beside(mcap_path))
+        try:
+            from hil.rerun_log import write_rrd_beside
+        except ImportError as exc:  # rerun-sdk missing: the MCAP is the recording of record
+            report.update({"rerun_recording": None, "rerun_error": f"rerun-sdk not importable: {exc}"})
+        else:
+            report.update(write_rrd_beside(mcap_path))
     # -- end of the Rerun recording --
     write_report(req.out_dir / "report.json", report)
-    return RunResult(req.out_dir, cause, report, runner.stats, time.perf_counter() - wall0)
+    return RunResult(req.out_dir, cause, report, runner.stats, time.perf_counter() - wall0, interrupted)
 
 
 def _median_ms(values: list[float]) -> float | None:

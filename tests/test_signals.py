@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import sys
@@ -49,9 +50,19 @@ def start_run(tmp_path: Path, sigint_ignored: bool = False) -> tuple[subprocess.
 def test_signal_is_a_clean_abort(tmp_path, read_mcap, sig, inherited_ignored):
     proc, mcap = start_run(tmp_path, sigint_ignored=inherited_ignored)
     time.sleep(2.5)  # into the sweep: approach and lead-in take about 1 s
+    signalled = time.monotonic()
     proc.send_signal(sig)
-    out, _ = proc.communicate(timeout=30)
+    proc.wait(timeout=30)
+    exit_s = time.monotonic() - signalled
+    out = proc.stdout.read() if proc.stdout else b""
     assert proc.returncode == 1, out.decode()
+    # the prompt is back within 1 s of the signal, the recording finished and readable
+    assert exit_s <= 1.0, f"the process exited {exit_s:.2f} s after {sig.name}"
+    summary = " ".join(out.decode().split())
+    assert "rerun not written (interrupted): hil view" in summary
+    report = json.loads((mcap.parent / "report.json").read_text())
+    assert report["outcome"] == "aborted" and report["rerun_recording"] is None and "rerun_deferred" in report
+    assert not (mcap.parent / "recording.rrd").exists()
     rec = read_mcap(mcap)
     evs = [m for _, _, m in rec["/events"]]
     abort = [e for e in evs if e.code == "abort"]
@@ -62,6 +73,10 @@ def test_signal_is_a_clean_abort(tmp_path, read_mcap, sig, inherited_ignored):
     assert pulses, "the signal came before any pulse"
     # the clean stop came within 0.5 s of the last pulse taken before the signal (10 Hz)
     assert 0 <= (_stamp(abort[0].header) - pulses[-1]) / 1e9 < 0.5
+    if sig == signal.SIGINT and not inherited_ignored:  # the deferred work: `hil view` converts it later
+        from hil.cli import _rrd_for
+
+        assert _rrd_for(mcap.parent) == mcap.parent / "recording.rrd" and (mcap.parent / "recording.rrd").is_file()
 
 
 def test_sigkill_leaves_a_recoverable_recording(tmp_path, read_mcap):
