@@ -20,3 +20,8 @@ trigger:
 scanner:
   host: 192.168.1.20               # the Vantage host running hilSendFrame.m
   port: 5005
+deadlines:                         # seconds: how long each device may take to connect and answer first
+  robot_s: 3.0                     # RTDE handshake and first data package (then `not answering`)
+  trigger_s: 1.0                   # the box's reply to SYNC?
+  scanner_s: 2.0                   # TCP connect to the Vantage host
+  laser_s: 5.0                     # hil doctor's whole laser check (each reply: the dialect's reply_timeout_s)

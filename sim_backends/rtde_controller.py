@@ -15,6 +15,15 @@ comma-separated variable names; ur_rtde's list ends with an empty name after the
 optionally input recipes (`I`), then start (`S`); the controller then sends data packages (`U`:
 uint8 recipe id, then each variable in recipe order) until pause (`P`) or disconnect.
 
+Safety as a real controller has it (`trip(stop)`, `STOPS`): each stop sets the safety mode, the
+safety status bits and, where the arm loses power (an e-stop, a violation, a fault), the robot
+mode; a protective stop or an e-stop ends the control script (runtime state PAUSED) and releasing
+the stop does not resume it, only a new upload does; a safeguard stop holds the program and resumes
+it on reset. The dashboard answers `robotmode`, `safetystatus`, `unlock protective stop` (refused
+within 5 s of the stop, as on a UR), `restart safety`, `power on` and `brake release`, and in Local
+mode (`remote_control=False`) refuses every command but queries, and no uploaded program starts:
+ur_rtde's control interface then refuses the arm on a PolyScope >= 5.6 address other than 127.0.0.1.
+
 The server runs in a child process, not a thread. `ur_rtde`'s Python bindings hold the GIL while
 the constructor (and `reconnect()`) wait for the handshake, so a server thread in the test's own
 process could never answer and the test would deadlock. The child is forked, so `pose_fn` may be
