@@ -243,7 +243,8 @@ def test_fuzz_trigger_box_line_parser(raw: bytes) -> None:
 def test_trigger_box_line_parser() -> None:
     assert parse_box_line(b"P 12 123456789\r") == BoxPulse(12, 123456789)
     assert parse_box_line(b"T 5") == BoxTime(5)
-    for bad in (b"P 1", b"P -1 5", b"P 1 5 6", b"P  1 5", b"T x", b"Q 1 2", b"P 1 " + b"9" * 30, b"\xff"):
+    assert parse_box_line(b"P 1 5 6") == BoxPulse(1, 5, 6)          # with the pulse's energy (uJ)
+    for bad in (b"P 1", b"P -1 5", b"P 1 5 x", b"P 1 5 6 7", b"P  1 5", b"T x", b"Q 1 2", b"P 1 " + b"9" * 30, b"\xff"):
         assert parse_box_line(bad) is None
 
 

@@ -4,7 +4,8 @@ the README states for it, each with a stated margin.
 Claimed (`hil run protocols/lateral_sweep.yaml --seed 0`): 600 frames at 10 Hz; rejection 0.67 %
 (the validity window's first 4 frames); MAE against the robot 0.011 mm lateral, 0.101 mm axial
 (the axial part is the uncalibrated 0.6° tilt of the simulated probe); against the simulator's
-truth 0.011 / 0.010 mm (each tip placed with the run's pooled speed estimate). Margins: rejection up to one tip lost (each costs about 5 frames of the
+truth 0.011 / 0.010 mm (each tip placed with the run's pooled speed estimate).
+Margins: rejection up to one tip lost (each costs about 5 frames of the
 window), so at most 1.2 %; each MAE within 0.003 mm (about a quarter of the lateral figure) and
 the axial MAE against the robot within 0.005 mm. The same seed gives the same frames anywhere; only
 the detector's arithmetic (bfloat16 or float32, by CPU) moves the figures, by far less than that.
