@@ -178,3 +178,37 @@ def test_a_protocol_speed_out_of_range_exits_2_before_anything_connects(tmp_path
     result = CliRunner().invoke(app, ["run", str(path)])
     assert result.exit_code == 2
     assert "tracking.sound_speed" in result.output and "1300-1800" in result.output
+
+
+def test_a_sweep_in_water_under_a_1540_header_is_tracked_at_the_measured_speed(tmp_path):
+    """The lateral sweep (two cycles) on the default rig with the medium at 1480 m/s, the header at 1540.
+
+    Claimed for the full sweep on the misaligned water rig (README): rejection 0.67 %, truth MAE
+    0.009 / 0.010 mm, the run's estimate 1480.2 m/s. Margins: one lost tip (about 5 frames of the
+    window) on 170 frames, so rejection <= 6 %; truth MAE within 0.01 mm of the claim; the estimate
+    within 3 m/s (the issue's bound). At 1540 the tips would sit 1.6 mm deep at 40 mm.
+    """
+    import json
+
+    from hil.config import load_rig
+    from hil.session import RunRequest, execute_run, prepare_run
+
+    rig_data = yaml.safe_load((ROOT / "protocols" / "sim_rig.yaml").read_text())
+    rig_data["sim"]["sound_speed_m_s"] = 1480.0
+    rig_data["sim"]["assumed_sound_speed_m_s"] = 1540.0
+    rig_path = tmp_path / "water_rig.yaml"
+    rig_path.write_text(yaml.safe_dump(rig_data))
+    proto_data = yaml.safe_load(PROTOCOL.read_text())
+    proto_data["sweep"]["cycles"] = 2
+    proto_path = tmp_path / "sweep.yaml"
+    proto_path.write_text(yaml.safe_dump(proto_data))
+    out = tmp_path / "run"
+    req = RunRequest(proto_path, load_protocol(proto_path), rig_path, load_rig(rig_path), None, out, 0, False)
+    assert execute_run(prepare_run(req)).cause is None
+    report = json.loads((out / "report.json").read_text())
+    assert report["rejection_rate"] <= 0.06
+    assert report["truth_mae_lateral_mm"] <= 0.02 and report["truth_mae_axial_mm"] <= 0.02
+    speed = report["sound_speed"]
+    assert speed["assumed_m_s"] == 1540.0
+    assert abs(speed["estimated_m_s"] - 1480.0) <= 3.0
+    assert speed["frames"] >= 150 and 0.5 < speed["sd_m_s"] < 20.0
