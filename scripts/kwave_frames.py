@@ -234,9 +234,12 @@ def choose_m(c: float, dx: float) -> int:
     return math.ceil(c / (CFL_MAX * dx * FS_HZ))
 
 
-def draw_scene(rng: np.random.Generator) -> dict:
-    """The brief's ranges: c 1440..1638 step 6, lateral -30..30 mm, axial 20..60 mm, 50 % artifacts."""
+def draw_scene(rng: np.random.Generator, medium_m_s: float | None = None) -> dict:
+    """The brief's ranges: c 1440..1638 step 6 (or `medium_m_s`), lateral -30..30 mm, axial 20..60 mm,
+    50 % artifacts."""
     c = 1440.0 + 6.0 * float(rng.integers(0, 34))
+    if medium_m_s is not None:
+        c = medium_m_s
     lateral = (-300 + float(rng.integers(0, 601))) * 0.1e-3
     axial = (100 + float(rng.integers(0, 201))) * 0.2e-3
     scene = {
@@ -255,7 +258,8 @@ def draw_scene(rng: np.random.Generator) -> dict:
 
 
 def write_dataset(
-    ds: Path, out: Path, seed: int, scenes: list[dict], frames: list[np.ndarray], clean: list[np.ndarray]
+    ds: Path, out: Path, seed: int, scenes: list[dict], frames: list[np.ndarray], clean: list[np.ndarray],
+    assumed_m_s: float = 1540.0,
 ) -> None:
     ds.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -269,7 +273,8 @@ def write_dataset(
         "channel_data": np.stack(frames).astype(np.int16),
         "fs_hz": np.float64(FS_HZ),
         "element_pitch_m": np.float64(PITCH_M),
-        "sound_speed_m_s": np.array([s["c"] for s in scenes], dtype=np.float64),
+        "sound_speed_m_s": np.array([s["c"] for s in scenes], dtype=np.float64),   # the medium's: a label
+        "assumed_sound_speed_m_s": np.full(len(scenes), assumed_m_s),             # the header a detector gets
         "t0_s": np.zeros(len(scenes)),
         "snr_db": np.array([s["snr_db"] for s in scenes], dtype=np.float64),
         "label_frame": table[:, 0].astype(np.int32),
@@ -286,6 +291,7 @@ def write_dataset(
     manifest = {
         "format": "hil-pa-dataset-v1", "variant": "kwave", "seed": seed, "frames": len(scenes),
         "shard_frames": len(scenes), "shards": ["shard-00000.npz"], "geometry": GEOMETRY,
+        "assumed_sound_speed_m_s": assumed_m_s,
         "simulator": f"k-wave-python {KWAVE_VERSION}, python backend (kspaceFirstOrder), 2-D",
     }
     (ds / "manifest.json.tmp").write_text(json.dumps(manifest, indent=2) + "\n")
@@ -302,6 +308,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--seed", type=int, default=2026)
     ap.add_argument("--dx-mm", type=float, default=0.15)
+    ap.add_argument("--medium", type=float, default=None,
+                    help="the medium's speed of sound for every frame, m/s (default: drawn per frame, 1440-1638)")
+    ap.add_argument("--assumed-sound-speed", type=float, default=1540.0,
+                    help="the speed written into the frames' headers, m/s: what a Vantage sequence assumes")
     args = ap.parse_args(argv)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -320,7 +330,7 @@ def main(argv: list[str] | None = None) -> int:
     lo, hi = -(1 << (ADC_BITS - 1)), (1 << (ADC_BITS - 1)) - 1
     scenes, frames, clean = [], [], []
     for f in range(args.frames):
-        s = draw_scene(rng)
+        s = draw_scene(rng, args.medium)
         m = choose_m(s["c"], dx)
         scale = counts_scale(cal, s["diameter"], s["c"])
         traces, info = simulate_disc(s["lateral"], s["axial"], s["diameter"], s["c"], dx, m)
@@ -340,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
         frames.append(np.clip(np.rint(noisy), lo, hi).astype(np.int16))
         clean.append(signal.astype(np.float32))
         scenes.append(s)
-        write_dataset(out / "ds", out, args.seed, scenes, frames, clean)
+        write_dataset(out / "ds", out, args.seed, scenes, frames, clean, args.assumed_sound_speed)
     log(f"done: {len(scenes)} frames")
     return 0
 
