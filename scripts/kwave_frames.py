@@ -10,8 +10,8 @@ It never runs in CI: it needs `k-wave-python` (not a project dependency) and tak
 minute per simulation. Run it from its own virtual environment, which is all it needs; it
 imports nothing from the repository, so the few probe constants are repeated here:
 
-    python3.11 -m venv /work/kwave_venv && /work/kwave_venv/bin/pip install k-wave-python numpy scipy
-    OMP_NUM_THREADS=1 /work/kwave_venv/bin/python scripts/kwave_frames.py --out /work/kwave
+    python3.11 -m venv kwave_venv && kwave_venv/bin/pip install k-wave-python numpy scipy
+    OMP_NUM_THREADS=1 kwave_venv/bin/python scripts/kwave_frames.py --out KWAVE_OUT
 
 Per frame: a 2-D homogeneous lossless medium (sound speed c, density 1000 kg/m^3); initial
 pressure = a uniform disc (diameter d, amplitude A; anti-aliased by 8x8 sub-cell coverage, then

@@ -4,7 +4,7 @@ Default: runs the lateral sweep with each detector on the default sim rig (0-1 r
 artifacts per frame) and on the clutter rig (plus 1-2 weak absorbers above the tip), for the given
 seeds, and prints per rig and detector the rejection rate and the MAE against the simulator's
 truth, with the validity rule and without it (every frame with a detected tip), as a Markdown
-table. Takes about 15 s per run on this machine; not part of CI.
+table. Takes about 15 s per run on a 2-core CPU; not part of CI.
 
     .venv/bin/python scripts/study_comparison.py --seeds 0 1 2 --out runs/comparison
 

@@ -5,8 +5,8 @@ by a percent from seed to seed; this renders many independent frames of the same
 `sim` section: tip, reflection artifacts, clutter, SNR, via `sim_backends.world.scene_around_tip`)
 at tip positions spread evenly along the protocol's sweep (planned in the rig's nominal probe
 frame, seen in the true one, as in a run: on the default rig the ends are at -20.0 and +18.0 mm,
-elevation -0.4 to +0.1 mm; before 2026-12-15 stop 11 the nominal frame was used, which missed
-the far end's hardest frames), runs the detector and the protocol's
+elevation -0.4 to +0.1 mm; the nominal frame alone would miss the far end's hardest frames),
+runs the detector and the protocol's
 selection on each, and counts the frames where the validity rule would lose the tip: no source,
 the selected tip more than `--miss-mm` from the truth, or its score under the rule's `min_score`.
 Each such frame costs a run up to `window_frames` valid frames.

@@ -6,15 +6,16 @@ beamformer and labelled and scored by the head; without one, they are reported a
 Weights are checked against the `.sha256` beside them before they are loaded (a mismatch is an
 error, not a warning), and loaded with `weights_only=True`. Inference runs under
 `torch.inference_mode` on the CPU with one torch thread (or the environment's `HIL_TORCH_THREADS`),
-while a second thread computes the frame's baseband for the placement: on this 2-core machine that
-was faster and steadier than the network on two threads (8 interleaved rounds of 200 frames:
-median 4.51 ms against 5.2 ms, and 7 of 8 rounds within 4.44-4.62 ms). oneDNN's threads wait on
-each other whenever the host takes one of the cores away.
+while a second thread computes the frame's baseband for the placement. Why not two torch threads:
+oneDNN's threads wait on each other whenever the host takes one of the cores away, so on a small
+or shared CPU the network on two threads is slower and less steady than one thread with the
+baseband beside it.
 
-The network computes in bfloat16 where the CPU multiplies it natively (`precision="auto"`; AMX on
-this machine): detect took 3.73 ms against 4.69 ms in float32 (8 alternating rounds of 200 Table
-I frames), the labels were the same on all 200 frames, the positions within 0.2 / 0.5 mm
-(median 0.04 / 0.09 um, the beamformer places them either way) and the logits within 0.21.
+The network computes in bfloat16 where the CPU multiplies it natively (`precision="auto"`: AMX or
+AVX512-BF16), and in float32 elsewhere, where bfloat16 would only be emulated. Why that is
+allowed: bfloat16 moves the logits only slightly, the labels are the head's decision on many
+features besides them, and the beamformer places every apex in float32 either way, so the
+detections hardly change; a recording names the precision it ran with.
 """
 
 from __future__ import annotations
@@ -182,11 +183,10 @@ def bench_inference(detector_names: tuple[str, ...] = ("amplitude_aware", "das")
     """ms per frame (median, p95) of each detector's `detect` on Table I frames (64 x 1024), same run.
 
     Each detector passes over the frames up to `rounds` times, and stops early once it has used
-    `budget_s` (delay-and-sum, 0.2 s a frame, takes one pass). Why passes: this host slows by a
-    third or more for seconds at a time, whatever it runs, and a pass of 200 frames takes about a
-    second (87 passes back to back over two minutes had medians of 4.25-7.73 ms); the median over
-    the passes' frames is the typical frame, and the passes' own medians, reported too, show the
-    spells.
+    `budget_s` (delay-and-sum, far slower, takes one pass). Why passes: a shared machine can slow
+    down by a third or more for seconds at a time, and a pass of 200 frames takes about a second,
+    so one pass may fall wholly in such a spell; the median over the passes' frames is the typical
+    frame, and the passes' own medians, reported too, show the spells.
 
     The learned detectors run with `threads` torch threads (with 1, as by default, their baseband
     runs on a second thread meanwhile); for them also the network alone (batch 1, `inference_mode`).

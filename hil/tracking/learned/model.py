@@ -255,9 +255,9 @@ class InferencePlan:
     """A `PANet` prepared by `fold_batch_norms` and `temporal_as_2d`, run as plain `F.conv2d` calls.
 
     Why: the same kernels on the same weights, without the modules' dispatch around each of the
-    ~40 layers a frame (hooks, `Sequential` iteration, attribute lookups). 5 interleaved rounds of
-    100 Table I frames here: 3.99 ms against 4.39 ms for the modules (the host in its slow state);
-    bit-identical outputs. Inference only: the plan knows nothing of training.
+    ~40 layers a frame (hooks, `Sequential` iteration, attribute lookups), which is a measurable
+    share of a few-millisecond frame; the outputs are bit-identical to the modules'. Inference
+    only: the plan knows nothing of training.
 
     `dtype`: float32 runs on the model's own weights, bit for bit as the modules do; bfloat16
     runs on bfloat16 copies of them (the frame is scaled in float32 first, the output is float32),
