@@ -304,7 +304,7 @@ def write_dataset(
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=Path("/work/kwave"))
+    ap.add_argument("--out", type=Path, required=True, help="folder for the dataset, the noiseless frames and the log")
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--seed", type=int, default=2026)
     ap.add_argument("--dx-mm", type=float, default=0.15)
