@@ -466,7 +466,18 @@ class _Controller:
             self.script_state = 0
 
     def inputs_changed(self) -> None:
-        """The script's loop: take a command when ready, signal done, get ready again on NO_CMD."""
+        """A client wrote its inputs: the script sees them at once rather than a cycle later."""
+        self.script_cycle()
+
+    def script_cycle(self) -> None:
+        """One pass of the script's main loop: take a command when ready, signal done, get ready again
+        on NO_CMD.
+
+        The real script reads its command register on every controller cycle (it calls sync()), so
+        this also runs each cycle, not only when inputs arrive: a program held by a safeguard stop
+        ignores the registers, and a NO_CMD written meanwhile (the clear that follows a finished
+        motion, when the stop lands just after it) must still make it ready once it resumes.
+        """
         with self.script_lock:
             if not self.shared.playing:
                 return
@@ -494,6 +505,7 @@ class _Controller:
         return int(((time.monotonic() if now is None else now) - self.t0) / self.period_s)
 
     def values(self, names: list[str], timestamp_s: float) -> list[Any]:
+        self.script_cycle()  # this cycle's registers are what the script wrote in it
         shared = self.shared
         safety_mode, safety_bits = int(shared.safety_mode.value), int(shared.safety_bits.value)
         robot_mode = int(shared.robot_mode.value)

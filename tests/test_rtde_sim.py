@@ -435,3 +435,78 @@ def test_ur5e_driver_commands_through_ur_rtde_control(controller: Any) -> None:
         assert wait_for(lambda: not ur.state().protective_stop)
     finally:
         ur.close()
+
+
+class RawRTDEClient:
+    """A bare RTDE client for the control script's register handshake, so that a test decides
+    exactly when each input arrives (ur_rtde sends its clear right after a motion, racing a stop)."""
+
+    HEADER = struct.Struct(">HB")
+    OUTPUTS = struct.Struct(">BiI")  # recipe id, output_int_register_0, runtime_state
+    INPUTS = struct.Struct(">Bi")    # recipe id, input_int_register_0
+
+    def __init__(self, host: str) -> None:
+        self.sock = socket.create_connection((host, 30004), timeout=2.0)
+        assert self.request(b"V", struct.pack(">H", 2)) == b"\x01"
+        reply = self.request(b"O", struct.pack(">d", 500.0) + b"output_int_register_0,runtime_state")
+        assert reply[1:] == b"INT32,UINT32"
+        self.output_id = reply[0]
+        reply = self.request(b"I", b"input_int_register_0")
+        assert reply[1:] == b"INT32"
+        self.input_id = reply[0]
+        assert self.request(b"S") == b"\x01"
+
+    def _read(self) -> tuple[bytes, bytes]:
+        head = self._exact(self.HEADER.size)
+        size, kind = self.HEADER.unpack(head)
+        return bytes([kind]), self._exact(size - self.HEADER.size)
+
+    def _exact(self, n: int) -> bytes:
+        buf = b""
+        while len(buf) < n:
+            chunk = self.sock.recv(n - len(buf))
+            assert chunk, "the controller closed the connection"
+            buf += chunk
+        return buf
+
+    def request(self, kind: bytes, payload: bytes = b"") -> bytes:
+        self.sock.sendall(self.HEADER.pack(self.HEADER.size + len(payload), kind[0]) + payload)
+        while True:
+            got, reply = self._read()
+            if got == kind:
+                return reply
+
+    def write_command(self, command: int) -> None:
+        payload = self.INPUTS.pack(self.input_id, command)
+        self.sock.sendall(self.HEADER.pack(self.HEADER.size + len(payload), ord("U")) + payload)
+
+    def wait_script_state(self, state: int, timeout_s: float = 1.0) -> bool:
+        """True once a data package shows the control script's handshake register at `state`."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            kind, payload = self._read()
+            if kind == b"U" and payload[0] == self.output_id:
+                _, script_state, runtime_state = self.OUTPUTS.unpack(payload)
+                if script_state == state and runtime_state == RUNTIME_STATE_PLAYING:
+                    return True
+        return False
+
+
+def test_a_clear_sent_while_a_safeguard_stop_holds_the_script_is_seen_when_it_resumes(controller: Any) -> None:
+    """The control script reads its command register every cycle: a NO_CMD that arrived while the
+    program was held (a stop landing right after a motion finished) makes it ready once it resumes."""
+    ready, done, move_l, no_cmd = 1, 2, 3, 0
+    ctl = controller(6)
+    client = RawRTDEClient(ctl.host)
+    try:
+        assert client.wait_script_state(ready)
+        client.write_command(move_l)
+        assert client.wait_script_state(done)
+        ctl.trip("safeguard_stop")
+        assert wait_for(lambda: ctl.runtime_state == RUNTIME_STATE_PAUSED)
+        client.write_command(no_cmd)  # the clear, while the program is held
+        time.sleep(0.05)
+        ctl.release_safeguard()
+        assert client.wait_script_state(ready)  # ur_rtde's next command waits for exactly this
+    finally:
+        client.sock.close()
