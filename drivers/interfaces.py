@@ -37,6 +37,11 @@ class ScannerError(DeviceError):
     """The scanner stream broke (disconnect beyond the grace period, unrecoverable framing)."""
 
 
+class ScannerMismatch(ScannerError):
+    """The sender on the scanner's link is not the one this rig expects (wire version, frame shape):
+    a set-up error to fix before a run, not a fault during one."""
+
+
 # ---------------------------------------------------------------------------------------------
 # Clock
 # ---------------------------------------------------------------------------------------------

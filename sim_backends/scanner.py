@@ -5,6 +5,12 @@ counting, not a stand-in. Frames are produced synchronously in the simulation cl
 (`on_pulse`), so their content depends only on virtual time; the socket only carries them. The
 send blocks when the client stops reading, which is the back-pressure the real link has too.
 
+Like `hilSendFrame.m`, it opens every connection with its hello, counts its acquisitions itself
+(`frame_counter`, +1 per acquisition whether or not a client listens) and forms each frame's
+`pulse_id` from that count plus its pulse-id offset; it never learns the laser's own count. So a
+skipped callback (`skip_callbacks`), where the Vantage does not count the acquisition, shifts every
+later pulse id by one, as on the real rig, and the orchestrator's pairing has to notice.
+
 Faults are injected here, at the bytes, because that is where the real ones happen.
 """
 
@@ -15,6 +21,7 @@ import dataclasses
 import socket
 import struct
 import threading
+import time
 from collections.abc import Callable
 from typing import Final, Literal
 
@@ -51,8 +58,15 @@ class SimVantageServer:
         host: str = "127.0.0.1",
         port: int = 0,
         send_timeout_s: float = 10.0,
+        hello: wire.SenderHello | None = None,
+        now_ns: Callable[[], int] = time.time_ns,
+        pulse_id_offset: int = 0,
     ) -> None:
         self._render = render
+        # The hello's constants; its stamp is taken from `now_ns` (the sender's clock) at each accept.
+        self._hello = hello
+        self._now_ns = now_ns
+        self.pulse_id_offset = pulse_id_offset
         self._host = host
         self._port = port
         # Bounds how long a client that stopped reading (but did not disconnect) can stall the
@@ -73,6 +87,8 @@ class SimVantageServer:
         self._refuse_pulses = 0
         self._corrupt_next: CorruptKind | None = None
         self._skip_pulses = 0
+        self._skip_callbacks = 0
+        self.callbacks_skipped = 0
         self.frames_sent_intact = 0  # what a client can decode: the sim's count of frames in flight
 
     # -- lifecycle ----------------------------------------------------------------------------
@@ -80,6 +96,8 @@ class SimVantageServer:
     def start(self) -> None:
         if self._started:
             return
+        if self._hello is None:  # a sender describes the frames it makes
+            self._hello = wire.hello_for(self._render(0, 0), "sim-vantage", self.pulse_id_offset)
         self._started = True
         self._listen()
 
@@ -111,9 +129,15 @@ class SimVantageServer:
     def on_pulse(self, pulse_id: int, t_ns: int) -> None:
         """Acquire and send the frame of one laser pulse (called in the sim clock's thread).
 
-        `render` decides `pulse_id` and `t_ns` of the frame (so a world can give the scanner its
-        own clock offset); the frame counter is the server's, like the Vantage's own.
+        `render` makes the frame of laser pulse `pulse_id` and decides its `t_ns` (so a world can
+        give the scanner its own clock offset); the frame counter and the frame's pulse id are the
+        server's own count, like the Vantage's.
         """
+        with self._lock:
+            if self._skip_callbacks > 0:  # the acquisition happened, the callback never ran: not counted
+                self._skip_callbacks -= 1
+                self.callbacks_skipped += 1
+                return
         frame = self._render(pulse_id, t_ns)
         with self._lock:
             counter = self.frame_counter
@@ -134,7 +158,8 @@ class SimVantageServer:
                 self._corrupt_next = None
         if conn is None:
             return
-        message = wire.encode_frame(dataclasses.replace(frame, frame_counter=counter))
+        message = wire.encode_frame(dataclasses.replace(
+            frame, frame_counter=counter, pulse_id=counter + self.pulse_id_offset))
         if kind is not None:
             message = damage(message, kind)
         with self._send_lock:
@@ -170,6 +195,12 @@ class SimVantageServer:
         """Lose the next `n_pulses` acquisitions (their frame numbers are used, nothing is sent)."""
         with self._lock:
             self._skip_pulses += max(0, n_pulses)
+
+    def skip_callbacks(self, n_pulses: int) -> None:
+        """The next `n_pulses` acquisitions never reach the sender's callback: nothing is sent and
+        nothing counted, so the frame counter shows no gap and later pulse ids are `n_pulses` short."""
+        with self._lock:
+            self._skip_callbacks += max(0, n_pulses)
 
     @property
     def listening(self) -> bool:
@@ -243,6 +274,12 @@ class SimVantageServer:
                 return
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             conn.settimeout(self._send_timeout_s)
+            assert self._hello is not None  # set in start()
+            try:  # the hello goes first on every connection, before any frame can
+                conn.sendall(wire.encode_hello(dataclasses.replace(self._hello, t_ns=self._now_ns())))
+            except OSError:
+                conn.close()
+                continue
             with self._lock:
                 if stop.is_set():
                     old: socket.socket | None = conn

@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.interfaces import ChannelFrame, DeviceError, DeviceTimeout, Scanner, ScannerError
+from drivers.interfaces import ChannelFrame, DeviceError, DeviceTimeout, Scanner, ScannerError, ScannerMismatch
 from drivers.scanner import wire
 from drivers.scanner.vantage import VantageScanner
 from sim_backends.scanner import SimVantageServer, damage
@@ -75,7 +75,7 @@ def test_header_is_76_bytes_little_endian() -> None:
     assert wire.HEADER_LEN == 76
     assert len(msg) == wire.message_len(3, 2) == 76 + 3 * 2 * 2 + 4
     assert msg[:4] == b"HILV"
-    assert struct.unpack_from("<HH", msg, 4) == (1, 76)
+    assert struct.unpack_from("<HH", msg, 4) == (2, 76)
     assert struct.unpack_from("<QQq", msg, 8) == (7, 9, -5)
     assert struct.unpack_from("<II", msg, wire.OFFSET_N_SAMPLES) == (3, 2)
     assert struct.unpack_from("<d", msg, wire.OFFSET_FS_HZ) == (20.8e6,)
@@ -105,8 +105,43 @@ def test_known_answer_shared_with_the_matlab_self_test() -> None:
     f = make_frame((i * 1000 + j).astype(np.int16), frame_counter=7, pulse_id=9, t_ns=-5)
     msg = wire.encode_frame(f)
     assert len(msg) == 92
-    assert struct.unpack("<I", msg[-4:]) == (2244104235,)
+    assert struct.unpack("<I", msg[-4:]) == (1808183674,)
     assert zlib.crc32(b"123456789") == 3421780262
+    hello = wire.encode_hello(SELFTEST_HELLO)
+    assert len(hello) == 100 and hello[:4] == b"HILO"
+    assert struct.unpack("<I", hello[-4:]) == (2201775503,)
+
+
+# hilSendFrame('selftest') encodes this hello too
+SELFTEST_HELLO = wire.SenderHello(2, "selftest", 3, 2, 20.8e6, 1540.0, 0.3e-3, 1.5e-6, 4, -5)
+
+
+def test_hello_layout_and_round_trip() -> None:
+    msg = wire.encode_hello(SELFTEST_HELLO)
+    assert struct.unpack_from("<4sHH", msg, 0) == (b"HILO", 2, 96)
+    assert msg[8:16] == b"selftest" and msg[16:40] == bytes(24)
+    assert struct.unpack_from("<IIddddqq", msg, 40) == (3, 2, 20.8e6, 1540.0, 0.3e-3, 1.5e-6, 4, -5)
+    assert struct.unpack_from("<I", msg, 96) == (zlib.crc32(msg[:96]),)
+    (_, frame_msg), = messages(1)
+    dec = wire.FrameDecoder()
+    got = dec.feed(msg + frame_msg)
+    assert got[0] == SELFTEST_HELLO and isinstance(got[1], ChannelFrame)
+    assert dec.hellos_decoded == 1 and dec.corrupt_count == 0
+
+
+def test_hello_of_another_wire_version_is_named() -> None:
+    # a future sender: its hello is longer, but the first 8 bytes and the trailing CRC keep their place
+    body = struct.pack("<4sHH", b"HILO", 3, 120) + bytes(112)
+    (_, frame_msg), = messages(1)
+    dec = wire.FrameDecoder()
+    got = dec.feed(body + struct.pack("<I", zlib.crc32(body)) + frame_msg)
+    assert got[0] == wire.UnsupportedSender(3) and isinstance(got[1], ChannelFrame)
+    assert dec.reject_reasons == {"wire version 3 (expected 2)": 1}
+
+
+def test_hello_mismatch_names_each_field() -> None:
+    expected = {"n_samples": 3, "n_channels": 64, "fs_hz": 20.8e6 * (1 + 1e-9), "sound_speed_m_s": None}
+    assert wire.hello_mismatch(SELFTEST_HELLO, expected) == ["n_channels 2 (expected 64)"]
 
 
 def test_round_trip_random_shapes() -> None:
@@ -195,7 +230,7 @@ def test_crc_mismatch_is_rejected() -> None:
 @pytest.mark.parametrize(
     ("offset", "fmt", "value"),
     [
-        (wire.OFFSET_VERSION, "<H", 2),
+        (wire.OFFSET_VERSION, "<H", 1),
         (wire.OFFSET_HEADER_LEN, "<H", 80),
         (wire.OFFSET_N_SAMPLES, "<I", 0),
         (wire.OFFSET_N_CHANNELS, "<I", 2**31),
@@ -213,9 +248,9 @@ def test_bad_header_fields_are_rejected(offset: int, fmt: str, value: int) -> No
 def test_reject_reasons_name_a_version_mismatch() -> None:
     ma, mb = (m for _, m in messages(2))
     bad = bytearray(ma)
-    struct.pack_into("<H", bad, wire.OFFSET_VERSION, 2)
+    struct.pack_into("<H", bad, wire.OFFSET_VERSION, 1)
     dec, _ = decode_all(bytes(bad) + b"\x00" * 100 + mb)
-    assert dec.reject_reasons == {"wire version 2 (expected 1)": 1}
+    assert dec.reject_reasons == {"wire version 1 (expected 2)": 1}
     dec, _ = decode_all(mb[:-1] + b"\x00" + mb)
     assert dec.reject_reasons == {"crc mismatch": 1}
 
@@ -481,3 +516,147 @@ def test_server_counts_pulses_without_a_client() -> None:
     assert srv.frame_counter == 2 and srv.frames_sent == 0
     srv.stop()
     srv.stop()
+
+
+# ---------------------------------------------------------------------------------------------
+# the decoder's promise, as a property: any mix of good messages, consistent-CRC messages of every
+# wrong length, hellos of this and other versions and garbage decodes to exactly the good ones
+# ---------------------------------------------------------------------------------------------
+
+
+def _with_crc(body: bytes) -> bytes:
+    return body + struct.pack("<I", zlib.crc32(body))
+
+
+def _frame_piece(draw, k: int) -> tuple[bytes, object]:
+    n_samples, n_channels = draw(st.integers(1, 40)), draw(st.integers(1, 8))
+    f = make_frame(pattern(n_samples, n_channels, offset=k), frame_counter=k, pulse_id=k + 1, t_ns=-k)
+    return wire.encode_frame(f), f
+
+
+def _wrong_length_frame(draw, k: int) -> bytes:
+    """A header for one shape, a payload of another length, and a CRC that is right for both."""
+    n_samples, n_channels = draw(st.integers(1, 40)), draw(st.integers(1, 8))
+    declared = n_samples * n_channels * 2
+    actual = draw(st.integers(0, declared + 64).filter(lambda n: n != declared))
+    # the header's payload_len either follows the shape (the bytes disagree) or the bytes (the shape disagrees)
+    payload_len = draw(st.sampled_from([declared, actual]))
+    header = wire.HEADER_STRUCT.pack(wire.MAGIC, wire.VERSION, wire.HEADER_LEN, k, k, 0, n_samples, n_channels,
+                                     1.0, 1540.0, 3e-4, 0.0, payload_len)
+    return _with_crc(header + draw(st.binary(min_size=actual, max_size=actual)))
+
+
+@st.composite
+def wire_streams(draw) -> tuple[list[bytes], list[object]]:
+    pieces: list[bytes] = []
+    expected: list[object] = []
+    for k in range(draw(st.integers(0, 8))):
+        kind = draw(st.sampled_from(["frame", "hello", "foreign_hello", "wrong_frame", "wrong_hello", "garbage"]))
+        if kind == "frame":
+            raw, f = _frame_piece(draw, k)
+            pieces.append(raw)
+            expected.append(f)
+        elif kind == "hello":
+            hello = wire.SenderHello(2, draw(st.text("abc-1.", max_size=32)), draw(st.integers(1, 2**32 - 1)),
+                                     draw(st.integers(1, 2**32 - 1)), *draw(st.lists(st.floats(allow_nan=False),
+                                                                                      min_size=4, max_size=4)),
+                                     draw(st.integers(-(2**63), 2**63 - 1)), draw(st.integers(-(2**63), 2**63 - 1)))
+            pieces.append(wire.encode_hello(hello))
+            expected.append(hello)
+        elif kind == "foreign_hello":
+            version = draw(st.integers(0, 2**16 - 1).filter(lambda v: v != wire.VERSION))
+            hello_len = draw(st.integers(8, 300))
+            pieces.append(_with_crc(struct.pack("<4sHH", wire.HELLO_MAGIC, version, hello_len)
+                                    + draw(st.binary(min_size=hello_len - 8, max_size=hello_len - 8))))
+            expected.append(wire.UnsupportedSender(version))
+        elif kind == "wrong_frame":
+            pieces.append(_wrong_length_frame(draw, k))
+        elif kind == "wrong_hello":
+            good = wire.encode_hello(SELFTEST_HELLO)[:-4]
+            hello_len = draw(st.integers(0, 300).filter(lambda n: n != wire.HELLO_LEN))
+            body = good[:6] + struct.pack("<H", hello_len) + good[8:]
+            pieces.append(_with_crc(body[: max(hello_len, 8)] if hello_len < len(body) else
+                                    body + bytes(hello_len - len(body))))
+        else:
+            pieces.append(draw(st.binary(max_size=200).filter(lambda b: b"HIL" not in b)))
+    return pieces, expected
+
+
+@settings(max_examples=300, deadline=None)
+@given(stream=wire_streams(), chunk=st.integers(1, 500))
+def test_property_decoder_never_raises_and_keeps_exactly_the_good_messages(stream, chunk: int) -> None:
+    pieces, expected = stream
+    dec = wire.FrameDecoder(FUZZ_MAX_SAMPLES)
+    # A message claiming more bytes than it has holds what follows until that many have arrived;
+    # on a live link the next acquisitions bring them, here the zeros (no magic) do.
+    data = b"".join(pieces) + bytes(dec.max_message_len)
+    got: list[object] = []
+    for k in range(0, len(data), chunk):
+        got += dec.feed(data[k : k + chunk])
+        _assert_bounded(dec)
+    assert len(got) == len(expected)
+    for g, e in zip(got, expected, strict=True):
+        if isinstance(e, ChannelFrame):
+            assert isinstance(g, ChannelFrame)
+            assert_same(g, e)
+        else:
+            assert g == e
+
+
+# ---------------------------------------------------------------------------------------------
+# the hello at connect
+# ---------------------------------------------------------------------------------------------
+
+
+def _one_shot_server(first_bytes: bytes) -> tuple[socket.socket, threading.Thread]:
+    """A listener that sends `first_bytes` to its first client and then keeps it open, silent."""
+    listener = socket.create_server(("127.0.0.1", 0))
+    held: list[socket.socket] = []
+
+    def serve() -> None:
+        conn, _ = listener.accept()
+        held.append(conn)
+        conn.sendall(first_bytes)
+        time.sleep(1.5)
+        conn.close()
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    return listener, thread
+
+
+def test_connect_reads_the_hello_and_the_sender_clock(server: SimVantageServer, scanners) -> None:
+    sc = connect(server, scanners)
+    hello = sc.hello
+    assert hello is not None and hello.wire_version == wire.VERSION and hello.sender_version == "sim-vantage"
+    assert (hello.n_samples, hello.n_channels, hello.fs_hz) == (64, 8, 20.8e6)
+    assert sc.hello_clock_offset_ns is not None and abs(sc.hello_clock_offset_ns) < 1e9
+
+
+@pytest.mark.parametrize(("first", "error", "match"), [
+    (b"", DeviceTimeout, "no hello within 0.3 s"),
+    (struct.pack("<4sHH", b"HILO", 3, 8) + struct.pack("<I", zlib.crc32(struct.pack("<4sHH", b"HILO", 3, 8))),
+     ScannerMismatch, "wire version 3, this hil speaks 2"),
+], ids=["silent", "wire_version_3"])
+def test_connect_refuses_a_sender_without_a_hello_of_this_version(first: bytes, error: type, match: str) -> None:
+    listener, _thread = _one_shot_server(first)
+    host, port = listener.getsockname()
+    sc = VantageScanner(host, port, hello_timeout_s=0.3)
+    with pytest.raises(error, match=match):
+        sc.connect()
+    listener.close()
+
+
+def test_a_changed_sender_after_a_reconnect_breaks_the_stream(scanners) -> None:
+    srv = SimVantageServer(render)
+    srv.start()
+    try:
+        sc = connect(srv, scanners)
+        assert srv._hello is not None
+        srv._hello = dataclasses.replace(srv._hello, n_channels=16)  # the sequence was edited and restarted
+        srv.drop_client()
+        assert srv.wait_for_client(1.0)
+        with pytest.raises(ScannerError, match="sender changed after a reconnect"):
+            sc.next_frame(1.0)
+    finally:
+        srv.stop()

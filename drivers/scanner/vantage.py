@@ -9,6 +9,10 @@ A dropped connection is survived for `reconnect_grace_s` by reconnecting in the 
 Vantage keeps acquiring; the frames sent while nobody listened show up as gaps in the frame
 counter, i.e. dropped frames). Past the grace the stream is declared broken and `next_frame`
 raises `ScannerError`, which the orchestrator treats as a fault.
+
+Every connection opens with the sender's hello (wire version 2). `connect` waits for it, so that
+a sender of another wire version, or none at all, is named before anything moves; a later hello
+that describes other frames than the first (the sequence was changed mid-run) breaks the stream.
 """
 
 from __future__ import annotations
@@ -18,10 +22,19 @@ import queue
 import socket
 import threading
 import time
+from collections.abc import Callable
+from dataclasses import replace
 from typing import Final
 
-from drivers.interfaces import ChannelFrame, DeviceError, DeviceTimeout, ScannerError, ScannerStats
-from drivers.scanner.wire import FrameDecoder
+from drivers.interfaces import (
+    ChannelFrame,
+    DeviceError,
+    DeviceTimeout,
+    ScannerError,
+    ScannerMismatch,
+    ScannerStats,
+)
+from drivers.scanner.wire import VERSION, FrameDecoder, SenderHello, UnsupportedSender
 
 _RECV_BYTES: Final = 1 << 16
 # How often blocked waits look up to see whether the link was closed or declared broken.
@@ -39,6 +52,8 @@ class VantageScanner:
         connect_timeout_s: float = 2.0,
         reconnect_grace_s: float = 2.0,
         queue_frames: int = 64,
+        hello_timeout_s: float = 2.0,
+        now_ns: Callable[[], int] = time.time_ns,
     ) -> None:
         if queue_frames < 1:
             raise ValueError("queue_frames must be at least 1")
@@ -46,6 +61,12 @@ class VantageScanner:
         self.port = port
         self.connect_timeout_s = connect_timeout_s
         self.reconnect_grace_s = reconnect_grace_s
+        self.hello_timeout_s = hello_timeout_s
+        self._now_ns = now_ns
+        self._hello: SenderHello | None = None
+        self._hello_offset_ns: int | None = None
+        self._unsupported: UnsupportedSender | None = None
+        self._hello_seen = threading.Event()
         self._frames: queue.Queue[ChannelFrame] = queue.Queue(maxsize=queue_frames)
         self._decoder = FrameDecoder()
         self._lock = threading.Lock()
@@ -75,6 +96,37 @@ class VantageScanner:
         self._sock = sock
         self._thread = threading.Thread(target=self._run, name=f"vantage-reader-{self._where}", daemon=True)
         self._thread.start()
+        try:
+            self._await_hello()
+        except DeviceError:
+            self.close()
+            raise
+
+    @property
+    def hello(self) -> SenderHello | None:
+        """The sender's hello of the first connection; None before it arrived."""
+        return self._hello
+
+    @property
+    def hello_clock_offset_ns(self) -> int | None:
+        """Sender clock minus this host's clock, from the hello's stamp against its arrival.
+
+        An upper bound of the true offset by the link's one-way delay (well under a millisecond on
+        the rig's direct Ethernet), which is what a check of the two clocks needs."""
+        return self._hello_offset_ns
+
+    def _await_hello(self) -> None:
+        if not self._hello_seen.wait(self.hello_timeout_s):
+            raise DeviceTimeout(
+                f"Vantage scanner at {self._where}: connected, but no hello within {self.hello_timeout_s:g} s: "
+                f"is hilSendFrame.m of wire version {VERSION} running there (hilSendFrame('start'))?"
+            )
+        if self._unsupported is not None:
+            raise ScannerMismatch(
+                f"Vantage scanner at {self._where}: the sender speaks wire version "
+                f"{self._unsupported.wire_version}, this hil speaks {VERSION}: install the "
+                "drivers/scanner/matlab/hilSendFrame.m of this hil on the Vantage host"
+            )
 
     def close(self) -> None:
         if self._closed:
@@ -161,10 +213,17 @@ class VantageScanner:
                 if not data:
                     self._lost(sock, "closed by the Vantage host")
                     continue
-                for frame in self._decoder.feed(data):
-                    self._count(frame)
-                    if not self._put(frame):
-                        return
+                for message in self._decoder.feed(data):
+                    if isinstance(message, ChannelFrame):
+                        self._count(message)
+                        if not self._put(message):
+                            return
+                    elif isinstance(message, SenderHello):
+                        self._on_hello(message)
+                    else:
+                        self._unsupported = message
+                        self._note(f"sender speaks wire version {message.wire_version} (expected {VERSION})")
+                        self._hello_seen.set()
         except Exception as exc:  # a bug here must surface as a fault, not as a silent stall
             self._failure = f"Vantage scanner at {self._where}: reader thread failed: {exc!r}"
             self._note(self._failure)
@@ -173,6 +232,19 @@ class VantageScanner:
                 sock, self._sock = self._sock, None
             if sock is not None:
                 sock.close()
+
+    def _on_hello(self, hello: SenderHello) -> None:
+        first = self._hello
+        if first is None:
+            self._hello_offset_ns = hello.t_ns - self._now_ns()
+            self._hello = hello
+            self._hello_seen.set()
+            return
+        if replace(hello, t_ns=first.t_ns) != first:
+            # Frames of another shape or stamped otherwise would be tracked as if nothing changed.
+            self._failure = (f"Vantage scanner at {self._where}: the sender changed after a reconnect: "
+                             f"{hello.describe()} (first: {first.describe()})")
+            self._note(self._failure)
 
     def _count(self, frame: ChannelFrame) -> None:
         with self._lock:
