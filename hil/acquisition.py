@@ -25,9 +25,12 @@ from drivers.interfaces import (
     LaserPulse,
     LaserState,
     PoseSample,
+    ScannerMismatch,
     TcpPose,
 )
+from drivers.scanner.wire import SenderHello, hello_mismatch
 from hil.config import Rig, WatchdogSpec
+from hil.pairing import Pairing, PulsePairing
 from hil.plan import check_approach
 from hil.recording import messages as msg
 from hil.recording.writer import Recorder
@@ -56,6 +59,7 @@ class RunStats:
     poses: int = 0
     pulses: int = 0
     frames_without_pulse: int = 0
+    pairing_mismatches: int = 0    # frames whose pulse disagreed in id, or that no pulse agreed with in time
     dropped_frames: int = 0
     experiment_s: float = 0.0   # clock time from the start of the procedure to the safe state
     detect_s: list[float] = field(default_factory=list)
@@ -109,7 +113,13 @@ class Acquisition:
         self._seen_reconnects = 0
         self._seen_corrupt = 0
         self._last_frame_counter: int | None = None
-        self._pending_pulses: list[LaserPulse] = []
+        self._last_clock_sync_ns = 0
+        self._box_offset_ns: int | None = None
+        self.refused = False    # the run stopped at a set-up mismatch (bad input, exit 2), not a fault
+        self.pairing: PulsePairing | None = None
+        if devices.trigger is not None:
+            self.pairing = PulsePairing(devices.trigger.next_pulse, int(round(watchdog.pairing_tolerance_ms * 1e6)),
+                                        watchdog.pulse_timeout_s, devices.scanner_lag_ns)
 
     # -- set-up ----------------------------------------------------------------------------------
     def write_header(self, context: RunContext, probe_in_base: RigidTransform) -> None:
@@ -126,13 +136,18 @@ class Acquisition:
         self.event("info", "run_start", f"{context.name} on rig {self.rig.name} ({context.mode})")
 
     def connect(self) -> None:
-        """Connect every device and check it is ready; nothing moves or emits."""
+        """Connect every device and check it is ready; nothing moves or emits.
+
+        The scanner comes first: a sender this rig is not set up for is refused before the
+        other devices are touched."""
         d = self.devices
+        d.scanner.connect()
+        self._check_hello()
         d.robot.connect()
         d.laser.connect()
         if d.trigger is not None:
             d.trigger.connect()
-        d.scanner.connect()
+            self._record_clock_sync("at connect")
         self.safety.to(SafetyState.CONNECTED, "all devices connected")
         if self.rig.robot is not None:
             offset = self.rig.robot.tcp_offset.transform()
@@ -149,6 +164,46 @@ class Acquisition:
         if abs(status.prf_hz - self.prf_hz) > 1e-6:
             raise RunAborted(f"laser runs at {status.prf_hz} Hz, the protocol needs {self.prf_hz} Hz")
         check_approach(self.rig, d.robot.tcp_pose())
+
+    def _check_hello(self) -> None:
+        """Record the scanner's hello and refuse a sender other than the rig file expects."""
+        hello: SenderHello | None = getattr(self.devices.scanner, "hello", None)
+        if hello is None:
+            return
+        offset_ns: int | None = getattr(self.devices.scanner, "hello_clock_offset_ns", None)
+        clock = "" if offset_ns is None else f"; its clock - hil's = {offset_ns / 1e6:+.3f} ms by the hello"
+        self.event("info", "scanner_hello", hello.describe() + clock)
+        self.recorder.add_metadata("hil.scanner", {
+            "wire_version": str(hello.wire_version), "sender_version": hello.sender_version,
+            "n_samples": str(hello.n_samples), "n_channels": str(hello.n_channels), "fs_hz": repr(hello.fs_hz),
+            "sound_speed_m_s": repr(hello.sound_speed_m_s), "element_pitch_m": repr(hello.element_pitch_m),
+            "t0_s": repr(hello.t0_s), "pulse_id_offset": str(hello.pulse_id_offset),
+            "hello_clock_offset_ns": "" if offset_ns is None else str(offset_ns),
+        })
+        expect = self.rig.scanner_expect
+        if expect is None:
+            return
+        problems = hello_mismatch(hello, expect.model_dump())
+        if problems:
+            raise ScannerMismatch(f"the scanner's sender is not what rig {self.rig.name!r} expects "
+                                  f"(scanner_expect): {'; '.join(problems)}")
+
+    def _record_clock_sync(self, when: str) -> None:
+        """The trigger box's clock offset, measured again (`sync_clock`) except at connect, on /events."""
+        trigger = self.devices.trigger
+        sync = getattr(trigger, "sync_clock", None)
+        if sync is None:
+            return
+        offset_ns = getattr(trigger, "offset_ns", None) if when == "at connect" else sync()
+        if not isinstance(offset_ns, int):
+            return
+        rtt_ns = getattr(trigger, "sync_rtt_ns", None) or 0
+        drift = ("" if self._box_offset_ns is None
+                 else f", {(offset_ns - self._box_offset_ns) / 1e3:+.1f} us since the last")
+        self.event("info", "clock_sync", f"trigger box clock - host = {offset_ns / 1e6:.3f} ms {when} (round trip "
+                   f"{rtt_ns / 1e6:.3f} ms{drift})")
+        self._box_offset_ns = offset_ns
+        self._last_clock_sync_ns = self.clock.now_ns()
 
     def arm(self, wavelength_nm: float) -> None:
         self.devices.laser.set_wavelength_nm(wavelength_nm)
@@ -202,12 +257,15 @@ class Acquisition:
                                      f"(frame_timeout_s {wd.frame_timeout_s} s)") from None
         received_ns = self.clock.now_ns()
         self._last_frame_ns = received_ns
-        pulse = self._pulse_for(frame)
+        pulse, paired = self._pulse_for(frame)
         # wake just after the next pulse is due, so a frame waits for the tracker as little as possible
         self._next_wake_ns = max(pulse.t_ns + self.period_ns + WAKE_AFTER_PULSE_NS, self._next_wake_ns - self.period_ns)
         self.drain_poses()
         self._check_laser()
-        return self._process(frame, pulse, received_ns)
+        record = self._process(frame, pulse, paired, received_ns)
+        if self.pairing is not None and received_ns - self._last_clock_sync_ns >= self.watchdog.clock_resync_s * 1e9:
+            self._record_clock_sync("while emitting")  # drift: the box's crystal and the host's differ
+        return record
 
     def _check_laser(self) -> None:
         """Read the laser's status every `laser_check_s`: a latched fault or an open interlock ends the run."""
@@ -247,6 +305,7 @@ class Acquisition:
             cause = f"interrupted by the operator ({exc})"
         except (DeviceError, RunAborted, ValueError) as exc:
             cause = f"{type(exc).__name__}: {exc}"
+            self.refused = isinstance(exc, ScannerMismatch)
         finally:
             self.finish(t_start_ns, cause, done_text)
         return cause
@@ -267,29 +326,35 @@ class Acquisition:
             self.devices.close()
 
     # -- internals -------------------------------------------------------------------------------
-    def _pulse_for(self, frame: ChannelFrame) -> LaserPulse:
-        """The laser pulse a frame recorded: from the trigger box by id, else from the scanner's stamp."""
-        trigger = self.devices.trigger
-        if trigger is None:
-            return LaserPulse(frame.pulse_id, frame.t_ns + self.devices.scanner_lag_ns)
-        while True:
-            pending = [p for p in self._pending_pulses if p.pulse_id >= frame.pulse_id]
-            self._pending_pulses = pending
-            match = next((p for p in pending if p.pulse_id == frame.pulse_id), None)
-            if match is not None:
-                self._pending_pulses.remove(match)
-                return match
-            if pending:  # the trigger is already past this frame's pulse
-                break
-            try:
-                self._pending_pulses.append(trigger.next_pulse(timeout_s=self.watchdog.pulse_timeout_s))
-            except DeviceTimeout:
-                break
-        self.stats.frames_without_pulse += 1
-        self.event("warning", "pulse_missing", f"no trigger pulse {frame.pulse_id}: stamped from the scanner")
-        return LaserPulse(frame.pulse_id, frame.t_ns + self.devices.scanner_lag_ns)
+    def _pulse_for(self, frame: ChannelFrame) -> tuple[LaserPulse, bool]:
+        """The laser pulse a frame recorded, and whether the trigger box vouches for it.
 
-    def _process(self, frame: ChannelFrame, pulse: LaserPulse, received_ns: int) -> FrameRecord:
+        With a trigger box, the pulse whose time agrees with the frame's stamp (`hil.pairing`);
+        without one, or when none agrees, the scanner's own stamp (not paired)."""
+        scanner_stamp = LaserPulse(frame.pulse_id, frame.t_ns + self.devices.scanner_lag_ns)
+        if self.pairing is None:
+            return scanner_stamp, False
+        outcome: Pairing = self.pairing.pair(frame)
+        if outcome.kind == "aligned":
+            self.event("info", "pulse_ids_aligned", outcome.detail)
+        elif outcome.kind == "realigned":
+            self.event("warning", "pairing_mismatch", outcome.detail)
+        elif outcome.kind == "missing":
+            self.stats.frames_without_pulse += 1
+            self.event("warning", "pulse_missing", outcome.detail + ": stamped from the scanner, not paired")
+        if outcome.is_mismatch:
+            self.stats.pairing_mismatches += 1
+            limit = self.watchdog.max_pairing_mismatches
+            if self.stats.pairing_mismatches > limit:
+                raise RunAborted(f"{self.stats.pairing_mismatches} frames did not pair with their trigger pulse, "
+                                 f"over the protocol's limit ({limit}): check the Vantage host's clock and the "
+                                 "sequence (hil doctor, docs/real_rig_scanner.md)")
+        if outcome.pulse is None:
+            offset = self.pairing.id_offset
+            return LaserPulse(frame.pulse_id + (offset or 0), scanner_stamp.t_ns), False
+        return outcome.pulse, True
+
+    def _process(self, frame: ChannelFrame, pulse: LaserPulse, paired: bool, received_ns: int) -> FrameRecord:
         if self._last_frame_counter is not None and frame.frame_counter != self._last_frame_counter + 1:
             gap = frame.frame_counter - self._last_frame_counter - 1
             self.stats.dropped_frames += max(gap, 0)
@@ -310,9 +375,10 @@ class Acquisition:
         tip = result.tip
         log_ns = self.clock.now_ns()
         w = self.recorder.write
-        w("/laser/pulse", msg.laser_pulse(pulse), received_ns)
+        if paired or self.pairing is None:  # a pulse the box did not report is not recorded as one
+            w("/laser/pulse", msg.laser_pulse(pulse), received_ns)
         w("/scanner/channel_data", msg.channel_image(frame, t), received_ns)
-        w("/scanner/frame_info", msg.frame_info(frame, t), received_ns)
+        w("/scanner/frame_info", msg.frame_info(frame, t, pulse.pulse_id, paired), received_ns)
         w("/detection/detections", msg.detections(t, frame.frame_counter, tip.detector, result.detections), log_ns)
         w("/tracking/tip", msg.tip_estimate(t, tip), log_ns)
         truth = self.devices.truth_in_probe(t) if self.devices.truth_in_probe is not None else None

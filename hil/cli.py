@@ -72,6 +72,8 @@ def run(
         raise _bad_input(str(exc)) from None
     _abort_on_signals()
     result = execute_run(prepared, console=None if quiet else console)
+    if result.refused:  # the rig is not set up as its file says: nothing moved or emitted
+        raise _bad_input(f"{rig_file}: {result.cause} (recording of the refusal: {result.out_dir / 'recording.mcap'})")
     _print_summary(result.report, result.out_dir, result.cause, result.wall_s)
     raise typer.Exit(EXIT_FAILED if result.cause else EXIT_OK)
 

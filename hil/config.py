@@ -107,6 +107,13 @@ class WatchdogSpec(_Model):
     max_dropped_frames: int = Field(30, ge=0, description="frames lost per run (counter gaps) before aborting")
     pose_stall_ms: float = Field(50.0, gt=0, le=10_000, description="longest gap in the robot's pose stream")
     laser_check_s: float = Field(0.5, gt=0, le=60, description="how often the laser's status is read while emitting")
+    pairing_tolerance_ms: float = Field(30.0, gt=0, description="a frame and a trigger-box pulse pair only if the "
+                                        "frame's stamp (plus the calibrated lag) is this close to the pulse time; "
+                                        "under half the laser period")
+    max_pairing_mismatches: int = Field(5, ge=0, description="frames per run whose pulse disagreed in id or that "
+                                        "no pulse agreed with in time, before aborting")
+    clock_resync_s: float = Field(10.0, gt=0, le=600, description="how often the trigger box's clock is "
+                                  "re-synchronised while emitting")
 
 
 class RecordingSpec(_Model):
@@ -125,6 +132,15 @@ class Protocol(_Model):
     recording: RecordingSpec = RecordingSpec()
     calibration: str | None = Field(None, description="calibration file, relative to the protocol file")
     max_calibration_residual_mm: float = Field(1.0, gt=0)
+
+    @model_validator(mode="after")
+    def _check(self) -> Protocol:
+        half_period_ms = 500.0 / self.laser.prf_hz
+        if self.watchdog.pairing_tolerance_ms >= half_period_ms:
+            raise ValueError(f"watchdog.pairing_tolerance_ms ({self.watchdog.pairing_tolerance_ms:g}) must be under "
+                             f"half the laser period ({half_period_ms:g} ms at {self.laser.prf_hz:g} Hz), so that "
+                             "only one pulse can agree with a frame")
+        return self
 
 
 # ------------------------------------------------------------------------------------------------
@@ -210,6 +226,12 @@ class ScannerCorruptFrameFault(_Fault):
     corruption: Literal["bad_magic", "wrong_length", "truncated"] = "bad_magic"
 
 
+class ScannerSkipCallbackFault(_Fault):
+    kind: Literal["scanner_skip_callback"]
+    count: int = Field(1, ge=1, le=100_000, description="acquisitions whose callback never runs: no frame, "
+                       "and the Vantage's count (so its pulse ids) falls behind the laser's")
+
+
 class FrameDropFault(_Fault):
     kind: Literal["frame_drop"]
     count: int = Field(1, ge=1, le=100_000)
@@ -236,10 +258,19 @@ class RobotPoseStallFault(_Fault):
 
 
 SimFault = Annotated[
-    ScannerDisconnectFault | ScannerCorruptFrameFault | FrameDropFault | LaserSerialTimeoutFault
+    ScannerDisconnectFault | ScannerCorruptFrameFault | ScannerSkipCallbackFault | FrameDropFault
+    | LaserSerialTimeoutFault
     | LaserFaultFault | RobotProtectiveStopFault | RobotPoseStallFault,
     Field(discriminator="kind"),
 ]
+
+
+class SimSenderSpec(_Model):
+    """What the simulated Vantage's sender says in its hello (the frames themselves follow the world)."""
+
+    sender_version: str = Field("sim-vantage", max_length=32)
+    wire_version: int = Field(2, ge=0, le=65535, description="another value simulates a sender of another version")
+    pulse_id_offset: int = Field(0, ge=0, description="added to the sender's acquisition count (hilCfg.pulseIdOffset)")
 
 
 class SimSettings(_Model):
@@ -256,6 +287,7 @@ class SimSettings(_Model):
     scanner_lag_ms: float = Field(0.0, ge=-1000, le=1000, description="scanner clock behind the robot clock")
     robot_start_mm: Vec3 | None = Field(None, description="tool tip at power-on, in base")
     faults: list[SimFault] = Field(default_factory=list, description="faults to inject, by kind")
+    sender: SimSenderSpec = SimSenderSpec()
 
     @model_validator(mode="after")
     def _check(self) -> SimSettings:
@@ -286,7 +318,20 @@ class TriggerConfig(_Model):
 
 class RealScannerConfig(_Model):
     host: str
-    port: int = Field(..., ge=1, le=65535)
+    port: int = Field(30100, ge=1, le=65535, description="hilCfg.port of hilSendFrame.m (the default of both is 30100)")
+    hello_timeout_s: float = Field(3.0, gt=0, le=60, description="longest wait after connecting for the sender's hello")
+
+
+class ScannerExpectation(_Model):
+    """What the scanner's hello must say for a run to start; absent fields accept anything."""
+
+    n_samples: int | None = Field(None, ge=1)
+    n_channels: int | None = Field(None, ge=1)
+    fs_hz: float | None = Field(None, gt=0)
+    sound_speed_m_s: float | None = Field(None, gt=0)
+    element_pitch_m: float | None = Field(None, gt=0)
+    t0_s: float | None = None
+    sender_version: str | None = None
 
 
 class Rig(_Model):
@@ -302,6 +347,9 @@ class Rig(_Model):
     laser: RealLaserConfig | None = None
     trigger: TriggerConfig | None = None
     scanner: RealScannerConfig | None = None
+    scanner_expect: ScannerExpectation | None = Field(None, description="what the scanner's hello must say (frame "
+                                                     "shape, fs, sound speed, ...): a run refuses another sender, "
+                                                     "exit 2, before anything moves")
 
     @model_validator(mode="after")
     def _check(self) -> Rig:

@@ -75,5 +75,6 @@ def _build_real(rig: Rig, protocol: Protocol, scanner_lag_ns: int) -> RigDevices
             raise ValueError("trigger.port is required for a serial_box trigger")
         trigger = SerialTriggerBox(rig.trigger.port, clock.now_ns, baud=rig.trigger.baud)
     scanner = VantageScanner(rig.scanner.host, rig.scanner.port,
-                             reconnect_grace_s=protocol.watchdog.scanner_grace_s)
+                             reconnect_grace_s=protocol.watchdog.scanner_grace_s,
+                             hello_timeout_s=rig.scanner.hello_timeout_s, now_ns=clock.now_ns)
     return RigDevices(clock, robot, laser, trigger, scanner, scanner_lag_ns)

@@ -59,6 +59,7 @@ class RunResult:
     report: dict[str, Any]
     stats: RunStats
     wall_s: float
+    refused: bool = False   # stopped at connect by a set-up mismatch (the scanner's hello): bad input
 
 
 def prepare_run(req: RunRequest) -> PreparedRun:
@@ -132,6 +133,7 @@ def execute_run(prep: PreparedRun, console: Console | None = None,
         "rig": req.rig.name, "seed": prep.seed, "calibration": prep.calibration.source,
         "recording": str(mcap_path), "recording_sha256": sha256_file(mcap_path),
         "dropped_frames": runner.stats.dropped_frames, "frames_without_pulse": runner.stats.frames_without_pulse,
+        "pairing_mismatches": runner.stats.pairing_mismatches,
         "detect_ms_median": _median_ms(runner.stats.detect_s),
     })
     # -- Rerun recording beside the closed MCAP (hil/rerun_log.py); a failure is noted, never fatal --
@@ -143,7 +145,7 @@ def execute_run(prep: PreparedRun, console: Console | None = None,
         report.update(write_rrd_beside(mcap_path))
     # -- end of the Rerun recording --
     write_report(req.out_dir / "report.json", report)
-    return RunResult(req.out_dir, cause, report, runner.stats, time.perf_counter() - wall0)
+    return RunResult(req.out_dir, cause, report, runner.stats, time.perf_counter() - wall0, runner.acq.refused)
 
 
 def _median_ms(values: list[float]) -> float | None:

@@ -2,8 +2,8 @@
 
 Each fault fires on the sim clock at `at_s` after the run's first laser pulse, and acts on the
 simulated device the way the real failure would look from the orchestrator's side: a dropped
-TCP connection, damaged bytes, a silent serial port, a latched laser error, a protective stop, a
-pose stream that stops. The orchestrator is never told; it has to notice.
+TCP connection, damaged bytes, a callback the Vantage skips, a silent serial port, a latched
+laser error, a protective stop, a pose stream that stops. The orchestrator is never told; it has to notice.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from hil.config import (
     RobotProtectiveStopFault,
     ScannerCorruptFrameFault,
     ScannerDisconnectFault,
+    ScannerSkipCallbackFault,
     SimFault,
 )
 from sim_backends.clock import SimClock
@@ -56,6 +57,8 @@ class FaultInjector:
             self.server.refuse_connections_for(max(1, math.ceil(fault.duration_s * self.prf_hz)))
         elif isinstance(fault, ScannerCorruptFrameFault):
             self.server.corrupt_next(fault.corruption)
+        elif isinstance(fault, ScannerSkipCallbackFault):
+            self.server.skip_callbacks(fault.count)
         elif isinstance(fault, FrameDropFault):
             self.server.skip_next(fault.count)
         elif isinstance(fault, LaserSerialTimeoutFault):

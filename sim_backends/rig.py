@@ -16,6 +16,7 @@ from drivers.interfaces import ChannelFrame, DeviceTimeout, PulseTrigger, Scanne
 from drivers.laser.opotek import OpotekLaser
 from drivers.laser.trigger import SerialTriggerBox
 from drivers.scanner.vantage import VantageScanner
+from drivers.scanner.wire import SenderHello
 from hil.config import Protocol, Rig
 from sim_backends.clock import SimClock
 from sim_backends.faults import FaultInjector
@@ -52,7 +53,11 @@ def build_sim_devices(rig: Rig, protocol: Protocol, realtime: bool = False, seed
     start_mm = settings.robot_start_mm or rig.nominal_probe_pose_in_base.translation_mm
     robot = SimRobot(clock, [v / 1000.0 for v in start_mm], rotvec)
     world = SimWorld(settings, robot, seed)
-    server = SimVantageServer(world.render_frame)
+    g, sender = world.geometry, settings.sender
+    hello = SenderHello(sender.wire_version, sender.sender_version, g.n_samples, g.n_elements, g.fs_hz,
+                        settings.sound_speed_m_s, g.pitch_m, 0.0, sender.pulse_id_offset, 0)
+    server = SimVantageServer(world.render_frame, hello=hello, now_ns=lambda: clock.now_ns() - world.scanner_lag_ns,
+                              pulse_id_offset=sender.pulse_id_offset)
     server.start()
     laser_device = SimOpotekLaser(clock, prf_hz=protocol.laser.prf_hz, seed=seed)
     laser_device.start()
@@ -68,7 +73,7 @@ def build_sim_devices(rig: Rig, protocol: Protocol, realtime: bool = False, seed
     laser_device.add_pulse_listener(lambda pulse: server.on_pulse(pulse.pulse_id, pulse.t_ns))
     laser = OpotekLaser(laser_device.port)
     host, port = server.address
-    client = VantageScanner(host, port, reconnect_grace_s=protocol.watchdog.scanner_grace_s)
+    client = VantageScanner(host, port, reconnect_grace_s=protocol.watchdog.scanner_grace_s, now_ns=clock.now_ns)
     scanner = SimPacedScanner(client, server)
     clock.add_settle_hook(server.settle)
     injector = FaultInjector(settings.faults, clock, laser_device, robot, server, protocol.laser.prf_hz)
@@ -98,6 +103,14 @@ class SimPacedScanner:
 
     def stats(self) -> ScannerStats:
         return self.inner.stats()
+
+    @property
+    def hello(self) -> SenderHello | None:
+        return self.inner.hello
+
+    @property
+    def hello_clock_offset_ns(self) -> int | None:
+        return self.inner.hello_clock_offset_ns
 
     def next_frame(self, timeout_s: float) -> ChannelFrame:
         if self.server.frames_sent_intact <= self._delivered:

@@ -62,11 +62,12 @@ def channel_image(frame: ChannelFrame, pulse_t_ns: int) -> dict[str, Any]:
     }
 
 
-def frame_info(frame: ChannelFrame, pulse_t_ns: int) -> dict[str, Any]:
+def frame_info(frame: ChannelFrame, pulse_t_ns: int, pulse_id: int | None = None,
+               pulse_paired: bool = False) -> dict[str, Any]:
     return {
         "header": header(pulse_t_ns, PROBE_FRAME),
         "frame_counter": frame.frame_counter,
-        "pulse_id": frame.pulse_id,
+        "pulse_id": frame.pulse_id if pulse_id is None else pulse_id,
         "scanner_stamp_ns": frame.t_ns,
         "fs_hz": frame.fs_hz,
         "sound_speed_m_s": frame.sound_speed_m_s,
@@ -74,6 +75,8 @@ def frame_info(frame: ChannelFrame, pulse_t_ns: int) -> dict[str, Any]:
         "t0_s": frame.t0_s,
         "n_samples": frame.n_samples,
         "n_channels": frame.n_channels,
+        "scanner_pulse_id": frame.pulse_id,
+        "pulse_paired": pulse_paired,
     }
 
 

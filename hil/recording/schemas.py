@@ -38,7 +38,7 @@ _DEFS: dict[str, str] = {
     "hil_msgs/FrameInfo": (
         "std_msgs/Header header     # stamp = the laser pulse time (host clock), frame_id = probe\n"
         "uint64 frame_counter       # the scanner's running frame number\n"
-        "uint64 pulse_id            # the laser pulse this frame recorded\n"
+        "uint64 pulse_id            # the laser pulse this frame recorded (the trigger box's id when paired)\n"
         "int64 scanner_stamp_ns     # the scanner's own trigger time, before clock correction\n"
         "float64 fs_hz              # sampling frequency\n"
         "float64 sound_speed_m_s    # sound speed the scanner assumes\n"
@@ -46,6 +46,8 @@ _DEFS: dict[str, str] = {
         "float64 t0_s               # time of sample 0 after the pulse\n"
         "uint32 n_samples\n"
         "uint32 n_channels\n"
+        "uint64 scanner_pulse_id    # the pulse id the scanner sent (its own count plus its offset)\n"
+        "bool pulse_paired          # a trigger-box pulse agreed with the frame's stamp (else: the scanner's)\n"
     ),
     "hil_msgs/LaserPulse": "std_msgs/Header header\nuint64 pulse_id\nfloat32 energy_mj\n",
     "hil_msgs/Detection": (
