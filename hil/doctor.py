@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 from hil.config import Protocol, Rig
 from hil.rig import RigDevices, build_devices
+from hil.scanner_check import describe_scanner
 
 
 @dataclass(frozen=True)
@@ -31,13 +32,13 @@ def diagnose(rig: Rig, protocol: Protocol) -> list[DeviceCheck]:
     except Exception as exc:
         return [DeviceCheck("rig", False, f"could not build the rig's devices: {type(exc).__name__}: {exc}")]
     try:
-        return _diagnose(devices)
+        return _diagnose(devices, rig, protocol)
     finally:
         with contextlib.suppress(Exception):
             devices.close()
 
 
-def _diagnose(d: RigDevices) -> list[DeviceCheck]:
+def _diagnose(d: RigDevices, rig: Rig, protocol: Protocol) -> list[DeviceCheck]:
     def robot() -> str:
         d.robot.connect()
         state = d.robot.state()
@@ -68,7 +69,7 @@ def _diagnose(d: RigDevices) -> list[DeviceCheck]:
 
     def scanner() -> str:
         d.scanner.connect()
-        return "connected; frames flow only with emission"
+        return describe_scanner(d.scanner, rig, protocol)
 
     checks = [_check("robot", robot), _check("laser", laser)]
     if d.trigger is not None:

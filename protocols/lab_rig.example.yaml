@@ -19,4 +19,4 @@ trigger:
   port: /dev/ttyACM0
 scanner:
   host: 192.168.1.20               # the Vantage host running hilSendFrame.m
-  port: 5005
+  port: 30100                      # hilCfg.port of hilSendFrame.m; 30100 is the default of both

@@ -158,3 +158,24 @@ def test_pairing_by_time_survives_lost_frames_and_lost_box_lines():
     assert kinds == [("aligned", 100), ("paired", 101), ("paired", 103), ("paired", 104), ("missing", None),
                      ("paired", 107)]
     assert pairing.pulses_without_frame == 2   # pulses 102 and 105
+
+
+# ---------------------------------------------------------------------------------------------
+# hil doctor shows the hello and checks the Vantage host's clock
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("sim_changes", "rig_changes", "ready", "text"), [
+    ({}, {}, True, "hello: sender 'sim-vantage', wire version 2, 1024 samples x 64 channels at 11.88 MHz"),
+    ({"scanner_lag_ms": 40}, {}, False, "Vantage clock - hil clock = -40.0 ms"),
+    ({}, {"scanner_expect": {"n_samples": 2048}}, False, "n_samples 1024 (expected 2048)"),
+], ids=["ready", "clock_off", "unexpected_shape"])
+def test_doctor_shows_the_hello_and_checks_the_scanner_clock(tmp_path, sim_changes, rig_changes, ready, text):
+    rig = yaml.safe_load((ROOT / "protocols" / "sim_rig.yaml").read_text())
+    rig["sim"].update(sim_changes)
+    rig.update(rig_changes)
+    (tmp_path / "rig.yaml").write_text(yaml.safe_dump(rig))
+    result = cli.invoke(app, ["doctor", "--rig", str(tmp_path / "rig.yaml")], env={"COLUMNS": "400"})
+    assert result.exit_code == (0 if ready else 1), result.output
+    line = next(ln for ln in result.output.splitlines() if "scanner" in ln)
+    assert text in line and ("│ yes" in line) == ready, line
