@@ -5,6 +5,7 @@ the time of one 1024 x 64 frame (CRC32 included) without a JVM."""
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import socket
@@ -23,8 +24,10 @@ ROOT = Path(__file__).resolve().parents[1]
 MATLAB_DIR = ROOT / "drivers" / "scanner" / "matlab"
 OCTAVE = shutil.which("octave-cli")
 
-pytestmark = pytest.mark.skipif(OCTAVE is None, reason="octave-cli is not installed (Debian: apt-get install "
-                                "octave octave-instrument-control; .ci/run installs both)")
+# Skipped where Octave is absent; CI sets HIL_REQUIRE_OCTAVE=1, so there a missing Octave fails.
+pytestmark = pytest.mark.skipif(OCTAVE is None and not os.environ.get("HIL_REQUIRE_OCTAVE"),
+                                reason="octave-cli is not installed (Debian: apt-get install octave "
+                                "octave-instrument-control; .ci/run installs both)")
 
 N_ROWS, N_COLUMNS = 1100, 70          # RData as the Vantage hands it over: more than is sent
 ROWS = np.arange(21, 21 + 1024)       # hilCfg.rows (1-based), as Receive.startSample:endSample
@@ -86,6 +89,7 @@ SCRIPT = textwrap.dedent("""\
 
 
 def test_octave_runs_the_sender_against_the_real_client(tmp_path):
+    assert OCTAVE is not None, "HIL_REQUIRE_OCTAVE is set but octave-cli is not on PATH"
     port = _free_port()
     stop = tmp_path / "stop"
     script = tmp_path / "sequence.m"
