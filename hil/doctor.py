@@ -20,10 +20,12 @@ from dataclasses import dataclass
 from drivers.interfaces import DeviceTimeout, LaserFault, RobotFault
 from hil.config import Protocol, Rig
 from hil.rig import RigDevices, build_devices
+from hil.scanner_check import describe_scanner
 
 READY, NOT_READY, ABSENT, NOT_ANSWERING = "ready", "not ready", "absent", "not answering"
 _SCRIPT_START_S = 5.0   # ur_rtde's own wait for its control script to start, inside the robot's connect
 _MARGIN_S = 1.0         # the reads after a connect, each bounded by its driver
+_SIM_HELLO_S = 2.0      # the simulated Vantage client's wait for its hello (VantageScanner's default)
 
 
 @dataclass(frozen=True)
@@ -76,7 +78,7 @@ def diagnose(rig: Rig, protocol: Protocol) -> list[DeviceCheck]:
         devices = build_devices(rig, protocol)
     except Exception as exc:
         return [DeviceCheck("rig", ABSENT, f"could not build the rig's devices: {type(exc).__name__}: {exc}")]
-    checks = _checks(devices, rig)
+    checks = _checks(devices, rig, protocol)
     started = time.monotonic()
     for check in checks:
         check.thread.start()
@@ -92,7 +94,7 @@ def diagnose(rig: Rig, protocol: Protocol) -> list[DeviceCheck]:
     return results
 
 
-def _checks(d: RigDevices, rig: Rig) -> list[_Check]:
+def _checks(d: RigDevices, rig: Rig, protocol: Protocol) -> list[_Check]:
     deadlines = rig.deadlines
 
     def robot() -> str:
@@ -133,7 +135,7 @@ def _checks(d: RigDevices, rig: Rig) -> list[_Check]:
 
     def scanner() -> str:
         d.scanner.connect()
-        return "connected; frames flow only with emission"
+        return describe_scanner(d.scanner, rig, protocol)
 
     checks = [
         _Check("robot", robot, d.robot.close, 3 * deadlines.robot_s + _SCRIPT_START_S + _MARGIN_S),
@@ -141,5 +143,7 @@ def _checks(d: RigDevices, rig: Rig) -> list[_Check]:
     ]
     if d.trigger is not None:
         checks.append(_Check("trigger", trigger, d.trigger.close, 5 * deadlines.trigger_s + _MARGIN_S))
-    checks.append(_Check("scanner", scanner, d.scanner.close, deadlines.scanner_s + _MARGIN_S))
+    # the connect, then the sender's hello (the client waits for it: a silent host is not answering)
+    hello_s = rig.scanner.hello_timeout_s if rig.scanner is not None else _SIM_HELLO_S
+    checks.append(_Check("scanner", scanner, d.scanner.close, deadlines.scanner_s + hello_s + _MARGIN_S))
     return checks

@@ -89,5 +89,6 @@ def _build_real(rig: Rig, protocol: Protocol, scanner_lag_ns: int) -> RigDevices
         trigger = SerialTriggerBox(rig.trigger.port, clock.now_ns, baud=rig.trigger.baud,
                                    sync_timeout_s=deadlines.trigger_s)
     scanner = VantageScanner(rig.scanner.host, rig.scanner.port,
-                             reconnect_grace_s=protocol.watchdog.scanner_grace_s, connect_timeout_s=deadlines.scanner_s)
+                             reconnect_grace_s=protocol.watchdog.scanner_grace_s, connect_timeout_s=deadlines.scanner_s,
+                             hello_timeout_s=rig.scanner.hello_timeout_s, now_ns=clock.now_ns)
     return RigDevices(clock, robot, laser, trigger, scanner, scanner_lag_ns)

@@ -16,6 +16,7 @@ from drivers.interfaces import ChannelFrame, DeviceTimeout, PulseTrigger, Scanne
 from drivers.laser.opotek import OpotekLaser
 from drivers.laser.trigger import SerialTriggerBox
 from drivers.scanner.vantage import VantageScanner
+from drivers.scanner.wire import SenderHello
 from sim_backends.clock import SimClock
 from sim_backends.faults import FaultInjector
 from sim_backends.laser import SimOpotekLaser, SimTriggerBox
@@ -61,7 +62,11 @@ def build_sim_devices(settings: SimSettings, *, tool_rotation_deg: Vec3, nominal
                            e.tcp_offset_error_mm[2] / 1000.0), seed)
     robot = SimRobot(clock, [v / 1000.0 for v in start_mm], rotvec, errors)
     world = SimWorld(settings, robot, seed)
-    server = SimVantageServer(world.render_frame)
+    g, sender = world.geometry, settings.sender
+    hello = SenderHello(sender.wire_version, sender.sender_version, g.n_samples, g.n_elements, g.fs_hz,
+                        settings.assumed_sound_speed_m_s, g.pitch_m, 0.0, sender.pulse_id_offset, 0)
+    server = SimVantageServer(world.render_frame, hello=hello, now_ns=lambda: clock.now_ns() - world.scanner_lag_ns,
+                              pulse_id_offset=sender.pulse_id_offset)
     server.start()
     laser_device = SimOpotekLaser(clock, prf_hz=prf_hz, seed=seed, energy_factor=(
         world.energy_factor if settings.laser_energy_sd > 0 else None))
@@ -78,7 +83,7 @@ def build_sim_devices(settings: SimSettings, *, tool_rotation_deg: Vec3, nominal
     laser_device.add_pulse_listener(lambda pulse: server.on_pulse(pulse.pulse_id, pulse.t_ns))
     laser = OpotekLaser(laser_device.port)
     host, port = server.address
-    client = VantageScanner(host, port, reconnect_grace_s=scanner_grace_s)
+    client = VantageScanner(host, port, reconnect_grace_s=scanner_grace_s, now_ns=clock.now_ns)
     scanner = SimPacedScanner(client, server)
     clock.add_settle_hook(server.settle)
     injector = FaultInjector(settings.faults, clock, laser_device, robot, server, prf_hz)
@@ -108,6 +113,14 @@ class SimPacedScanner:
 
     def stats(self) -> ScannerStats:
         return self.inner.stats()
+
+    @property
+    def hello(self) -> SenderHello | None:
+        return self.inner.hello
+
+    @property
+    def hello_clock_offset_ns(self) -> int | None:
+        return self.inner.hello_clock_offset_ns
 
     def next_frame(self, timeout_s: float) -> ChannelFrame:
         if self.server.frames_sent_intact <= self._delivered:
