@@ -19,7 +19,7 @@ trigger:
   port: /dev/ttyACM0
 scanner:
   host: 192.168.1.20               # the Vantage host running hilSendFrame.m
-  port: 5005
+  port: 30100                      # hilCfg.port of hilSendFrame.m; 30100 is the default of both
 deadlines:                         # seconds: how long each device may take to connect and answer first
   robot_s: 3.0                     # RTDE handshake and first data package (then `not answering`)
   trigger_s: 1.0                   # the box's reply to SYNC?

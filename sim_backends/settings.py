@@ -82,6 +82,12 @@ class ScannerCorruptFrameFault(_Fault):
     corruption: Literal["bad_magic", "wrong_length", "truncated"] = "bad_magic"
 
 
+class ScannerSkipCallbackFault(_Fault):
+    kind: Literal["scanner_skip_callback"]
+    count: int = Field(1, ge=1, le=100_000, description="acquisitions whose callback never runs: no frame, "
+                       "and the Vantage's count (so its pulse ids) falls behind the laser's")
+
+
 class FrameDropFault(_Fault):
     kind: Literal["frame_drop"]
     count: int = Field(1, ge=1, le=100_000)
@@ -117,8 +123,9 @@ class RobotPoseStallFault(_Fault):
 
 
 SimFault = Annotated[
-    ScannerDisconnectFault | ScannerCorruptFrameFault | FrameDropFault | LaserSerialTimeoutFault
-    | LaserFaultFault | RobotProtectiveStopFault | RobotSafetyStopFault | RobotPoseStallFault,
+    ScannerDisconnectFault | ScannerCorruptFrameFault | ScannerSkipCallbackFault | FrameDropFault
+    | LaserSerialTimeoutFault | LaserFaultFault | RobotProtectiveStopFault | RobotSafetyStopFault
+    | RobotPoseStallFault,
     Field(discriminator="kind"),
 ]
 
@@ -227,6 +234,14 @@ class RobotErrorSpec(StrictModel):
     tcp_offset_error_mm: Vec3 = Field((0.0, 0.0, 0.0), description="real tip minus the configured TCP, tool frame")
 
 
+class SimSenderSpec(StrictModel):
+    """What the simulated Vantage's sender says in its hello (the frames themselves follow the world)."""
+
+    sender_version: str = Field("sim-vantage", max_length=32)
+    wire_version: int = Field(2, ge=0, le=65535, description="another value simulates a sender of another version")
+    pulse_id_offset: int = Field(0, ge=0, description="added to the sender's acquisition count (hilCfg.pulseIdOffset)")
+
+
 class SimSettings(StrictModel):
     """The simulated world's truth, which the orchestrator never reads directly."""
 
@@ -257,6 +272,7 @@ class SimSettings(StrictModel):
     laser_energy_sd: float = Field(0.0, ge=0, le=0.5, description="pulse-to-pulse energy spread, fraction rms; "
                                    "the signal scales with each pulse's energy")
     robot_errors: RobotErrorSpec = RobotErrorSpec()
+    sender: SimSenderSpec = SimSenderSpec()
 
     @model_validator(mode="after")
     def _check(self) -> SimSettings:
