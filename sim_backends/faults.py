@@ -25,6 +25,7 @@ from sim_backends.settings import (
     RobotSafetyStopFault,
     ScannerCorruptFrameFault,
     ScannerDisconnectFault,
+    ScannerBadHeaderFault,
     ScannerSkipCallbackFault,
     SimFault,
 )
@@ -58,6 +59,8 @@ class FaultInjector:
             self.server.refuse_connections_for(max(1, math.ceil(fault.duration_s * self.prf_hz)))
         elif isinstance(fault, ScannerCorruptFrameFault):
             self.server.corrupt_next(fault.corruption)
+        elif isinstance(fault, ScannerBadHeaderFault):
+            self.server.bad_header_speed(fault.count, fault.sound_speed_m_s)
         elif isinstance(fault, ScannerSkipCallbackFault):
             self.server.skip_callbacks(fault.count)
         elif isinstance(fault, FrameDropFault):

@@ -88,6 +88,7 @@ class SimVantageServer:
         self._corrupt_next: CorruptKind | None = None
         self._skip_pulses = 0
         self._skip_callbacks = 0
+        self._bad_header: tuple[int, float] = (0, 0.0)   # frames left, the sound speed their headers say
         self.callbacks_skipped = 0
         self.frames_sent_intact = 0  # what a client can decode: the sim's count of frames in flight
 
@@ -156,10 +157,14 @@ class SimVantageServer:
             kind = self._corrupt_next if conn is not None else None
             if kind is not None:
                 self._corrupt_next = None
+            header_speed = frame.sound_speed_m_s
+            if self._bad_header[0] > 0:
+                header_speed = self._bad_header[1]
+                self._bad_header = (self._bad_header[0] - 1, header_speed)
         if conn is None:
             return
         message = wire.encode_frame(dataclasses.replace(
-            frame, frame_counter=counter, pulse_id=counter + self.pulse_id_offset))
+            frame, frame_counter=counter, pulse_id=counter + self.pulse_id_offset, sound_speed_m_s=header_speed))
         if kind is not None:
             message = damage(message, kind)
         with self._send_lock:
@@ -195,6 +200,11 @@ class SimVantageServer:
         """Lose the next `n_pulses` acquisitions (their frame numbers are used, nothing is sent)."""
         with self._lock:
             self._skip_pulses += max(0, n_pulses)
+
+    def bad_header_speed(self, n_frames: int, sound_speed_m_s: float) -> None:
+        """The next `n_frames` frames' headers say `sound_speed_m_s` (NaN, 0, ...): a misconfigured sequence."""
+        with self._lock:
+            self._bad_header = (max(0, n_frames), sound_speed_m_s)
 
     def skip_callbacks(self, n_pulses: int) -> None:
         """The next `n_pulses` acquisitions never reach the sender's callback: nothing is sent and

@@ -82,6 +82,12 @@ class ScannerCorruptFrameFault(_Fault):
     corruption: Literal["bad_magic", "wrong_length", "truncated"] = "bad_magic"
 
 
+class ScannerBadHeaderFault(_Fault):
+    kind: Literal["scanner_bad_header"]
+    count: int = Field(1, ge=1, le=100_000, description="frames whose header carries `sound_speed_m_s`")
+    sound_speed_m_s: float = Field(float("nan"), description="what those headers say (NaN by default)")
+
+
 class ScannerSkipCallbackFault(_Fault):
     kind: Literal["scanner_skip_callback"]
     count: int = Field(1, ge=1, le=100_000, description="acquisitions whose callback never runs: no frame, "
@@ -123,7 +129,8 @@ class RobotPoseStallFault(_Fault):
 
 
 SimFault = Annotated[
-    ScannerDisconnectFault | ScannerCorruptFrameFault | ScannerSkipCallbackFault | FrameDropFault
+    ScannerDisconnectFault | ScannerCorruptFrameFault | ScannerBadHeaderFault | ScannerSkipCallbackFault
+    | FrameDropFault
     | LaserSerialTimeoutFault | LaserFaultFault | RobotProtectiveStopFault | RobotSafetyStopFault
     | RobotPoseStallFault,
     Field(discriminator="kind"),

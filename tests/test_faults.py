@@ -121,3 +121,25 @@ def test_same_faults_same_recording(tmp_path, read_mcap):
     ra, rb = read_mcap(a, deserialize=False), read_mcap(b, deserialize=False)
     for topic in ("/scanner/channel_data", "/tracking/tip", "/laser/pulse", "/tf"):
         assert [raw for _, raw, _ in ra[topic]] == [raw for _, raw, _ in rb[topic]], topic
+
+
+@pytest.mark.parametrize("speed", [float("nan"), 900.0])
+def test_a_frame_whose_header_speed_is_impossible_is_recorded_not_tracked(tmp_path, read_mcap, speed):
+    """A misconfigured sequence's header (NaN, 900 m/s): each such frame is recorded and its tip not
+    tracked, with a warning; the run goes on and the frames after it are tracked again."""
+    result, mcap = run_with_faults(tmp_path, [{"kind": "scanner_bad_header", "at_s": 1.0, "count": 3,
+                                               "sound_speed_m_s": speed}])
+    assert result.exit_code == 0, result.output
+    rec = read_mcap(mcap)
+    warned = [e for e in events(rec) if e.code == "frame_not_tracked"]
+    assert len(warned) == 3 and all(e.level == "warning" and "header sound speed" in e.text for e in warned)
+    infos = [m for _, _, m in rec["/scanner/frame_info"]]
+    bad = [i for i in infos if not 1300.0 <= i.sound_speed_m_s <= 1800.0]
+    assert len(bad) == 3                                   # the frames are recorded, headers as received
+    tips = {(t.header.stamp.sec, t.header.stamp.nanosec): t for _, _, t in rec["/tracking/tip"]}
+    for info in bad:
+        assert not tips[(info.header.stamp.sec, info.header.stamp.nanosec)].detected
+    assert len(rec["/scanner/channel_data"]) == len(infos) == len(tips)
+    assert events(rec)[-1].code == "run_complete"
+    # tracking resumes: invalid are the first window (4), the bad frames (3) and the window refilling (4)
+    assert sum(t.valid for t in tips.values()) >= len(tips) - 4 - 3 - 4 - 1
