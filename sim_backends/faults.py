@@ -23,9 +23,9 @@ from sim_backends.settings import (
     RobotPoseStallFault,
     RobotProtectiveStopFault,
     RobotSafetyStopFault,
+    ScannerBadHeaderFault,
     ScannerCorruptFrameFault,
     ScannerDisconnectFault,
-    ScannerBadHeaderFault,
     ScannerSkipCallbackFault,
     SimFault,
 )
