@@ -46,6 +46,7 @@ import rerun.blueprint as rrb
 
 from drivers.geometry import RigidTransform
 from drivers.interfaces import ChannelFrame
+from drivers.probe import element_index, lateral_of_element_m
 from hil.recording.previews import BeamformedDisplay
 from hil.recording.reader import Recording, frame_of, read_recording
 
@@ -144,10 +145,10 @@ def _log_static(rec: rr.RecordingStream, probe_in_base: RigidTransform | None) -
 
 def _channel_pixel(lateral_m: float, axial_m: float, info: Any) -> tuple[float, float]:
     """Where a point in `probe` appears in the channel data: its nearest element, its arrival there."""
-    col = lateral_m / info.element_pitch_m + (info.n_channels - 1) / 2 + 0.5
+    col = element_index(lateral_m, info.n_channels, info.element_pitch_m) + 0.5
     col = min(max(col, 0.0), float(info.n_channels))
-    dx = lateral_m - (np.clip(round(col - 0.5), 0, info.n_channels - 1) - (info.n_channels - 1) / 2) * \
-        info.element_pitch_m
+    dx = lateral_m - lateral_of_element_m(np.clip(round(col - 0.5), 0, info.n_channels - 1), info.n_channels,
+                                          info.element_pitch_m)
     row = (float(np.hypot(dx, axial_m)) / info.sound_speed_m_s - info.t0_s) * info.fs_hz + 0.5
     return col, row
 

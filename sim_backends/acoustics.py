@@ -54,6 +54,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy.special import ndtri
 
+from drivers import probe
+from drivers.probe import P4_2V
 from sim_backends.electronics import Electronics, add_electronics
 
 __all__ = [
@@ -94,13 +96,13 @@ class ProbeGeometry:
     profile, at 1540 m/s) of 5.6 mm at 20 mm depth, 2.5 mm at the focus and 9.6 mm at 120 mm.
     """
 
-    n_elements: int = 64
-    pitch_m: float = 0.3e-3
-    element_width_m: float = 0.25e-3
-    fs_hz: float = 11.88e6
+    n_elements: int = P4_2V.n_elements
+    pitch_m: float = P4_2V.pitch_m
+    element_width_m: float = P4_2V.element_width_m
+    fs_hz: float = P4_2V.fs_hz
     n_samples: int = 1024
-    centre_frequency_hz: float = 2.7e6
-    fractional_bandwidth: float = 0.74           # -6 dB, of the centre frequency
+    centre_frequency_hz: float = P4_2V.centre_frequency_hz
+    fractional_bandwidth: float = P4_2V.fractional_bandwidth   # -6 dB, of the centre frequency
     elevation_aperture_m: float = 14e-3
     elevation_focus_m: float = 60e-3
     reference_distance_m: float = 40e-3           # where an amplitude-1 absorber peaks at 1
@@ -120,8 +122,7 @@ class ProbeGeometry:
 
     @property
     def element_lateral_m(self) -> npt.NDArray[np.float64]:
-        index = np.arange(self.n_elements, dtype=np.float64)
-        return (index - (self.n_elements - 1) / 2) * self.pitch_m
+        return probe.element_lateral_m(self.n_elements, self.pitch_m)
 
     @property
     def aperture_m(self) -> float:

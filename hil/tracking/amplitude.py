@@ -30,10 +30,11 @@ import numpy as np
 import numpy.typing as npt
 
 from drivers.interfaces import ChannelFrame
+from drivers.probe import P4_2V
 
 __all__ = ["DEFAULT_CENTRE_FREQUENCY_HZ", "signal_amplitude"]
 
-DEFAULT_CENTRE_FREQUENCY_HZ = 2.7e6    # Verasonics P4-2v
+DEFAULT_CENTRE_FREQUENCY_HZ = P4_2V.centre_frequency_hz
 DEFAULT_HALF_WINDOW_M = 1.5e-3         # covers both edge pulses of a 2.1 mm source, plus the pulse
 
 _peak_lock = threading.Lock()

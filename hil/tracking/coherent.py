@@ -23,6 +23,7 @@ import numpy as np
 import numpy.typing as npt
 import scipy.fft
 
+from drivers import probe
 from drivers.interfaces import ChannelFrame
 from hil.tracking.amplitude import DEFAULT_CENTRE_FREQUENCY_HZ
 
@@ -47,7 +48,7 @@ __all__ = [
     "without_waveform",
 ]
 
-MATCHED_FRACTIONAL_BANDWIDTH = 0.74   # -6 dB, of the matched band-pass before demodulation (P4-2v)
+MATCHED_FRACTIONAL_BANDWIDTH = probe.P4_2V.fractional_bandwidth   # -6 dB, of the matched band-pass before demodulation
 _PHASE_TABLE_SIZE = 4096            # carrier phase lookup: 0.09 degree steps
 _PHASE = np.exp(1j * (2 * np.pi * np.arange(_PHASE_TABLE_SIZE) / _PHASE_TABLE_SIZE)).astype(np.complex64)
 _PHASE.setflags(write=False)
@@ -113,8 +114,8 @@ def lateral_half_window_m(frame: ChannelFrame, lateral_m: float, axial_m: float,
 
 
 def element_lateral_m(frame: ChannelFrame) -> npt.NDArray[np.float32]:
-    n = frame.n_channels
-    return ((np.arange(n, dtype=np.float64) - (n - 1) / 2) * frame.element_pitch_m).astype(np.float32)
+    """The frame's element positions (`probe.element_lateral_m`) in float32, as the beamformer sums in it."""
+    return probe.element_lateral_m(frame.n_channels, frame.element_pitch_m).astype(np.float32)
 
 
 _element_lateral_m = element_lateral_m
@@ -258,7 +259,7 @@ def arc_search(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, r
     apart, brightest first: at low SNR the envelope sum's maximum can sit on a noise bump.
     """
     cfg = search or ApexSearch()
-    edge = side * (frame.n_channels - 1) / 2 * frame.element_pitch_m
+    edge = side * probe.outer_element_lateral_m(frame.n_channels, frame.element_pitch_m)
     radius = max(radius_m, 1e-3)
     lo, hi = -math.radians(cfg.inward_deg), math.pi / 2
     n_arc = max(3, math.ceil((hi - lo) * radius / cfg.arc_step_m) + 1)
@@ -320,7 +321,7 @@ def refine_apex(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, 
     cfg = search or ApexSearch()
     half_aperture = frame.n_channels * frame.element_pitch_m / 2
     side = 1 if lateral_m >= 0 else -1
-    edge = side * (frame.n_channels - 1) / 2 * frame.element_pitch_m
+    edge = side * probe.outer_element_lateral_m(frame.n_channels, frame.element_pitch_m)
     radius = (first_arrival_s * frame.sound_speed_m_s if first_arrival_s is not None
               else math.hypot(lateral_m - edge, axial_m))
     tried: list[Apex] = []

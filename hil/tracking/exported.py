@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from drivers.interfaces import ChannelFrame
+from drivers.probe import P4_2V
 from hil.checksums import check_sidecar, sha256_file
 from hil.tracking.amplitude import signal_amplitude
 from hil.tracking.detection import Detection, DetectionLabel
@@ -73,7 +74,7 @@ class ExportedDetector:
             # frame of the shape it was exported for, not on the first frame of a run
             with torch.inference_mode():
                 probe = self._module(torch.zeros(1, 1, *self.frame_shape),
-                                     torch.tensor([11.88e6, 1540.0, 0.3e-3, 0.0]))
+                                     torch.tensor([P4_2V.fs_hz, 1540.0, P4_2V.pitch_m, 0.0]))
             _check_form(self.path, probe)
 
     def detect(self, frame: ChannelFrame) -> list[Detection]:

@@ -43,6 +43,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from drivers import probe
+from drivers.probe import P4_2V
 from hil.config import Precision
 
 __all__ = [
@@ -65,10 +67,10 @@ __all__ = [
 
 @dataclass(frozen=True)
 class ModelConfig:
-    n_channels: int = 64
+    n_channels: int = P4_2V.n_elements
     n_samples: int = 1024
-    fs_hz: float = 11.88e6
-    pitch_m: float = 0.3e-3
+    fs_hz: float = P4_2V.fs_hz
+    pitch_m: float = P4_2V.pitch_m
     axial_stride: int = 4
     lateral_range_m: tuple[float, float] = (-78e-3, 78e-3)
     lateral_cell_m: float = 2e-3
@@ -92,9 +94,7 @@ class ModelConfig:
 
     @property
     def element_lateral_m(self) -> npt.NDArray[np.float64]:
-        index = np.arange(self.n_channels, dtype=np.float64)
-        lateral: npt.NDArray[np.float64] = (index - (self.n_channels - 1) / 2) * self.pitch_m
-        return lateral
+        return probe.element_lateral_m(self.n_channels, self.pitch_m)
 
     def to_dict(self) -> dict[str, object]:
         d = asdict(self)
@@ -381,7 +381,7 @@ def prepare_samples(
 
 def _nearest_element(lateral_m: npt.ArrayLike, cfg: ModelConfig) -> npt.NDArray[np.float64]:
     xe = cfg.element_lateral_m
-    idx = np.clip(np.rint(np.asarray(lateral_m, dtype=np.float64) / cfg.pitch_m + (cfg.n_channels - 1) / 2),
+    idx = np.clip(np.rint(probe.element_index(np.asarray(lateral_m, dtype=np.float64), cfg.n_channels, cfg.pitch_m)),
                   0, cfg.n_channels - 1)
     near: npt.NDArray[np.float64] = np.asarray(xe[idx.astype(np.int64)], dtype=np.float64)
     return near
@@ -507,8 +507,8 @@ def evidence_at(out: torch.Tensor, lateral_m: float, axial_m: float, sound_speed
     and one 3 x 3 slice: asked a few times per frame, the vectorised path's overheads cost 0.2 ms.
     """
     n = cfg.n_channels
-    nearest = min(max(round(lateral_m / cfg.pitch_m + (n - 1) / 2), 0), n - 1)
-    dx = lateral_m - (nearest - (n - 1) / 2) * cfg.pitch_m
+    nearest = min(max(round(probe.element_index(lateral_m, n, cfg.pitch_m)), 0), n - 1)
+    dx = lateral_m - probe.lateral_of_element_m(nearest, n, cfg.pitch_m)
     u = math.hypot(dx, axial_m) / sound_speed_m_s * cfg.fs_hz / cfg.axial_stride
     v = (lateral_m - cfg.lateral_range_m[0]) / cfg.lateral_cell_m
     i, j = math.floor(u), math.floor(v)
