@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import statistics
 import tempfile
 import time
@@ -24,8 +25,9 @@ from drivers.interfaces import ChannelFrame
 from hil.acquisition import FrameRecord
 from hil.config import load_protocol, load_rig
 from hil.session import RunRequest, execute_run, prepare_run
+from hil.tracking.das import DelayAndSumDetector
 from hil.tracking.registry import make_detector
-from sim_backends.acoustics import ProbeGeometry, bench_render, random_scene, render_frames
+from sim_backends.acoustics import ProbeGeometry, Sphere, bench_render, random_scene, render_frame, render_frames
 
 DEFAULT_RIG = Path(__file__).resolve().parents[1] / "protocols" / "sim_rig.yaml"
 BENCH_RIG = Path(__file__).resolve().parents[1] / "protocols" / "sim_rig_bench.yaml"
@@ -126,6 +128,101 @@ def bench_protocol(protocol_path: Path, realtime: bool, cycles: int | None = Non
     }
 
 
+def bench_das(n_frames: int = 200, seed: int = 0) -> dict[str, float]:
+    """ms per frame and median absolute errors on 1.5 mm sources, 20-60 mm deep, ±25 mm, SNR -5..2."""
+    geometry = ProbeGeometry()
+    rng = np.random.default_rng(seed)
+    det = DelayAndSumDetector()
+    frames, truth = [], []
+    for k in range(n_frames):
+        x, z = float(rng.uniform(-25e-3, 25e-3)), float(rng.uniform(20e-3, 60e-3))
+        c = 1540.0
+        samples = render_frame(geometry, [Sphere(x, z, 1.5e-3, float(rng.uniform(0.7, 1.1)))], c,
+                               float(rng.uniform(-5, 2)), rng)
+        frames.append(ChannelFrame(samples, geometry.fs_hz, c, geometry.pitch_m, 0.0, k, k, 0))
+        truth.append((x, z))
+    det.detect(frames[0])
+    elapsed, err_x, err_z, found = [], [], [], 0
+    for frame, (x, z) in zip(frames, truth, strict=True):
+        t0 = time.perf_counter()
+        dets = det.detect(frame)
+        elapsed.append(time.perf_counter() - t0)
+        if dets:
+            best = max(dets, key=lambda d: d.score)
+            found += 1
+            err_x.append(abs(best.lateral_m - x))
+            err_z.append(abs(best.axial_m - z))
+    return {
+        "ms_per_frame_median": 1e3 * float(np.median(elapsed)),
+        "ms_per_frame_p95": 1e3 * float(np.percentile(elapsed, 95)),
+        "found_fraction": found / n_frames,
+        "lateral_mae_median_mm": 1e3 * float(np.median(err_x)) if err_x else math.nan,
+        "axial_mae_median_mm": 1e3 * float(np.median(err_z)) if err_z else math.nan,
+        "lateral_err_p95_mm": 1e3 * float(np.percentile(err_x, 95)) if err_x else math.nan,
+        "axial_err_p95_mm": 1e3 * float(np.percentile(err_z, 95)) if err_z else math.nan,
+    }
+
+
+def bench_inference(detector_names: tuple[str, ...] = ("amplitude_aware", "das"), n_frames: int = 200,
+                    seed: int = 0, threads: int = 1, rounds: int = 5,
+                    budget_s: float = 10.0, precision: str = "auto") -> dict[str, dict[str, Any]]:
+    """ms per frame (median, p95) of each detector's `detect` on Table I frames (64 x 1024), same run.
+
+    Each detector passes over the frames up to `rounds` times, and stops early once it has used
+    `budget_s` (delay-and-sum, far slower, takes one pass). Why passes: a shared machine can slow
+    down by a third or more for seconds at a time, and a pass of 200 frames takes about a second,
+    so one pass may fall wholly in such a spell; the median over the passes' frames is the typical
+    frame, and the passes' own medians, reported too, show the spells.
+
+    The learned detectors run with `threads` torch threads (with 1, as by default, their baseband
+    runs on a second thread meanwhile); for them also the network alone (batch 1, `inference_mode`).
+    """
+    import torch
+
+    from hil.tracking.learned.detector import LearnedDetector
+
+    torch.set_num_threads(threads)
+    geometry = ProbeGeometry()
+    rng = np.random.default_rng(seed)
+    scenes = [random_scene(rng) for _ in range(n_frames)]
+    data = render_frames(geometry, scenes, rng)
+    frames = [ChannelFrame(data[i], geometry.fs_hz, s.sound_speed_m_s, geometry.pitch_m, 0.0, i, i, 0)
+              for i, s in enumerate(scenes)]
+    figures: dict[str, dict[str, Any]] = {}
+    for name in detector_names:
+        det = make_detector(name, precision=precision)
+        torch.set_num_threads(threads)          # after the detector's own default
+        for f in frames[:10]:
+            det.detect(f)
+        times: list[float] = []
+        passes: list[float] = []
+        start = time.perf_counter()
+        while len(passes) < max(rounds, 1) and not (passes and time.perf_counter() - start > budget_s):
+            this_pass = []
+            for f in frames:
+                t = time.perf_counter()
+                det.detect(f)
+                this_pass.append(time.perf_counter() - t)
+            passes.append(1e3 * statistics.median(this_pass))
+            times.extend(this_pass)
+        times.sort()
+        row: dict[str, Any] = {"median_ms": round(1e3 * statistics.median(times), 3),
+                               "p95_ms": round(1e3 * times[int(0.95 * (len(times) - 1))], 3),
+                               "frames": len(times), "pass_median_ms": [round(v, 3) for v in passes],
+                               "precision": getattr(det, "precision", "")}
+        if isinstance(det, LearnedDetector):
+            net = []
+            x = torch.from_numpy(data[0].astype(np.float32))[None, None]
+            with torch.inference_mode():
+                for _ in range(n_frames):
+                    t = time.perf_counter()
+                    det.forward(x)
+                    net.append(time.perf_counter() - t)
+            row["network_median_ms"] = round(1e3 * statistics.median(net), 3)
+        figures[name] = row
+    return figures
+
+
 def run_benchmarks(n_frames: int, protocol_path: Path, realtime: bool = False, skip_run: bool = False,
                    soak_minutes: float = 0.0, rerun: bool = False, inference: bool = False,
                    console: Console | None = None,
@@ -138,8 +235,6 @@ def run_benchmarks(n_frames: int, protocol_path: Path, realtime: bool = False, s
     figures["render_bench_world_frames_per_s"] = round(bench_world_render(BENCH_RIG, n_frames), 1)
     figures["das_detect"] = {k: round(v, 3) for k, v in bench_detector("das", min(n_frames, 300)).items()}
     if inference:
-        from hil.tracking.learned.detector import bench_inference
-
         figures["inference"] = bench_inference(inference_detectors, n_frames=min(n_frames, 200),
                                                precision=inference_precision)
     if not skip_run:

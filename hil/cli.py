@@ -340,7 +340,7 @@ def train(
     checkpoint_every: Annotated[int, typer.Option(help="also write OUT.partial.pt every N steps")] = 0,
     head_frames: Annotated[int, typer.Option(help="held-out frames the waveform head is fitted on (0: none)")] = 8000,
     head_hard_frames: Annotated[int, typer.Option(help="more head frames with a bright reflection near its source "
-                                                  "(weighted to their share)")] = 6000,   # waveforms.HEAD_HARD_FRAMES
+                                                  "(weighted to their share)")] = 6000,   # head_fit.HEAD_HARD_FRAMES
     init: Annotated[Path | None, typer.Option(help="fine-tune: start from this weights file's network")] = None,
     width: Annotated[int, typer.Option(help="channels of the network's temporal part (cost goes as width^2)")] = 128,
 ) -> None:

@@ -17,9 +17,9 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from drivers.interfaces import ChannelFrame  # noqa: E402
+from hil.bench import bench_das  # noqa: E402
 from hil.tracking.amplitude import signal_amplitude  # noqa: E402
 from hil.tracking.das import DelayAndSumDetector  # noqa: E402
-from hil.tracking.das import bench as bench_das  # noqa: E402
 from sim_backends.acoustics import ProbeGeometry, Sphere, bench_render, render_frame  # noqa: E402
 
 

@@ -5,8 +5,8 @@ checked even where importing would fail): every `import` and `from ... import`, 
 or inside a function, except those under `if TYPE_CHECKING:`. `from pkg import name` depends
 on `pkg.name` where that is a module of the project, else on `pkg`.
 
-Rules that still fail on this branch are marked `xfail(strict=True)`: when the work that fixes
-one is merged, its test passes, the strict xfail turns that into a failure, and the mark is removed.
+In hil/tracking only the modules that train or evaluate detectors on simulated data
+(`TRACKING_OFFLINE`) may import the simulator; the modules a run uses may not.
 """
 
 from __future__ import annotations
@@ -17,15 +17,13 @@ from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("drivers", "sim_backends", "calibration", "hil")
 
 # hil/tracking modules that train or evaluate detectors on simulated data: they may use the simulator
 TRACKING_OFFLINE = frozenset({
     "hil.tracking.learned.dataset", "hil.tracking.learned.train", "hil.tracking.learned.evaluate",
-    "hil.tracking.learned.commands",
+    "hil.tracking.learned.commands", "hil.tracking.learned.head_fit",
 })
 
 
@@ -126,8 +124,6 @@ def test_calibration_imports_nothing_of_hil_or_the_simulator():
     assert violations("calibration", ("hil", "sim_backends")) == []
 
 
-@pytest.mark.xfail(strict=True, reason="inference modules use sim_backends.acoustics for their offline benches "
-                   "(das.py, learned/waveforms.py, learned/detector.py); issue 16/19 work in hil/tracking")
 def test_tracking_inference_imports_nothing_of_the_simulator():
     assert violations("hil.tracking", ("sim_backends",), allowed=TRACKING_OFFLINE) == []
 
@@ -191,13 +187,6 @@ def test_cycle_finder_finds_a_cycle_and_only_that():
     assert _cycles({"a": {"b"}, "b": set()}) == []
 
 
-@pytest.mark.xfail(strict=True, reason="learned/detector.py, waveforms.py, train.py and tracking/registry.py "
-                   "import each other in a circle; issue 16/19 work in hil/tracking")
 def test_no_import_cycles():
     assert _cycles(_project_graph()) == []
 
-
-def test_no_import_cycles_outside_hil_tracking():
-    """The cycles that remain (see the xfail above) are all inside hil/tracking."""
-    outside = [c for c in _cycles(_project_graph()) if not all(_in(m, "hil.tracking") for m in c)]
-    assert outside == []

@@ -36,6 +36,7 @@ from hil.tracking.learned.dataset import (
     write_dataset,
 )
 from hil.tracking.learned.detector import MODELS_DIR, LearnedDetector, ProximalRule
+from hil.tracking.learned.head_fit import HEAD_HARD_FRAMES, _targets, fit_head, hard_pair
 from hil.tracking.learned.model import (
     InferencePlan,
     ModelConfig,
@@ -53,16 +54,12 @@ from hil.tracking.learned.model import (
 from hil.tracking.learned.train import TrainConfig, train
 from hil.tracking.learned.waveforms import (
     FEATURES,
-    HEAD_HARD_FRAMES,
     Waveform,
     WaveformHead,
     _edge_position,
     _lead_m,
     _own_place,
-    _targets,
     companion_search,
-    fit_head,
-    hard_pair,
     locate_waveforms,
     placement_band,
 )
@@ -613,7 +610,7 @@ def test_sweep_frames_script_counts_the_frames_where_the_tip_is_lost() -> None:
 
 
 def test_bench_inference_times_every_pass_and_stops_at_its_budget() -> None:
-    from hil.tracking.learned.detector import bench_inference
+    from hil.bench import bench_inference
 
     full = bench_inference(("amplitude_aware",), n_frames=12, rounds=2, budget_s=60.0)["amplitude_aware"]
     assert full["frames"] == 24 and len(full["pass_median_ms"]) == 2

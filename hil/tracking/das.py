@@ -33,7 +33,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import threading
-import time
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -41,6 +40,7 @@ import numpy as np
 import numpy.typing as npt
 import scipy.sparse
 
+from drivers import probe
 from drivers.interfaces import ChannelFrame
 from hil.tracking.amplitude import DEFAULT_CENTRE_FREQUENCY_HZ, signal_amplitude
 from hil.tracking.coherent import (
@@ -56,7 +56,7 @@ from hil.tracking.coherent import (
 from hil.tracking.detection import Detection
 from hil.tracking.sound_speed import with_measured_speed
 
-__all__ = ["DasConfig", "DasImage", "DelayAndSumDetector", "bench"]
+__all__ = ["DasConfig", "DasImage", "DelayAndSumDetector"]
 
 
 
@@ -122,8 +122,7 @@ class _Acquisition:
 
     @property
     def element_lateral_m(self) -> npt.NDArray[np.float64]:
-        index = np.arange(self.n_channels, dtype=np.float64)
-        return (index - (self.n_channels - 1) / 2) * self.element_pitch_m
+        return probe.element_lateral_m(self.n_channels, self.element_pitch_m)
 
 
 @dataclass(frozen=True)
@@ -306,45 +305,3 @@ class DelayAndSumDetector:
         scored = [dataclasses.replace(d, score=d.score * min(1.0, c / strongest)) if strongest > 0 else d
                   for d, c in zip(detections, contrasts, strict=True)]
         return with_measured_speed(frame, scored, iq, t.band)
-
-
-def bench(n_frames: int = 200, seed: int = 0) -> dict[str, float]:
-    """ms per frame and median absolute errors on 1.5 mm sources, 20-60 mm deep, ±25 mm, SNR -5..2."""
-    from sim_backends.acoustics import ProbeGeometry, Sphere, render_frame
-
-    geometry = ProbeGeometry()
-    rng = np.random.default_rng(seed)
-    det = DelayAndSumDetector()
-    frames, truth = [], []
-    for k in range(n_frames):
-        x, z = float(rng.uniform(-25e-3, 25e-3)), float(rng.uniform(20e-3, 60e-3))
-        c = 1540.0
-        samples = render_frame(geometry, [Sphere(x, z, 1.5e-3, float(rng.uniform(0.7, 1.1)))], c,
-                               float(rng.uniform(-5, 2)), rng)
-        frames.append(ChannelFrame(samples, geometry.fs_hz, c, geometry.pitch_m, 0.0, k, k, 0))
-        truth.append((x, z))
-    det.detect(frames[0])
-    elapsed, err_x, err_z, found = [], [], [], 0
-    for frame, (x, z) in zip(frames, truth, strict=True):
-        t0 = time.perf_counter()
-        dets = det.detect(frame)
-        elapsed.append(time.perf_counter() - t0)
-        if dets:
-            best = max(dets, key=lambda d: d.score)
-            found += 1
-            err_x.append(abs(best.lateral_m - x))
-            err_z.append(abs(best.axial_m - z))
-    return {
-        "ms_per_frame_median": 1e3 * float(np.median(elapsed)),
-        "ms_per_frame_p95": 1e3 * float(np.percentile(elapsed, 95)),
-        "found_fraction": found / n_frames,
-        "lateral_mae_median_mm": 1e3 * float(np.median(err_x)) if err_x else math.nan,
-        "axial_mae_median_mm": 1e3 * float(np.median(err_z)) if err_z else math.nan,
-        "lateral_err_p95_mm": 1e3 * float(np.percentile(err_x, 95)) if err_x else math.nan,
-        "axial_err_p95_mm": 1e3 * float(np.percentile(err_z, 95)) if err_z else math.nan,
-    }
-
-
-if __name__ == "__main__":
-    for key, value in bench().items():
-        print(f"{key:24s} {value:8.3f}")

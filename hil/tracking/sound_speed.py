@@ -39,10 +39,23 @@ from hil.tracking.coherent import (
 )
 from hil.tracking.detection import Detection
 
-__all__ = ["SPEED_RANGE_M_S", "SpeedFit", "fit_speed", "place_at_speed", "speed_in_range", "with_measured_speed"]
+__all__ = ["SPEED_FIT", "SPEED_RANGE_M_S", "SpeedFit", "SpeedFitSettings", "fit_speed", "place_at_speed",
+           "speed_in_range", "with_measured_speed"]
 
 SPEED_RANGE_M_S = (1300.0, 1800.0)    # what a header, a protocol number or an estimate may be
-MAX_RMS_CYCLES = 0.125                # a fit whose times scatter more than this (carrier cycles) did not lock on
+
+
+@dataclass(frozen=True)
+class SpeedFitSettings:
+    """The fit's tuned settings (part of the learned detector's `DetectorConfig`)."""
+
+    iterations: int = 3                # Gauss-Newton steps
+    half_window_s: float = 1.2e-6      # each element's samples about its modelled arrival
+    max_rms_cycles: float = 0.125      # a fit whose times scatter more than this (carrier cycles) did not lock on
+    tukey_c: float = 4.685             # the biweight's cut-off, in robust standard deviations
+
+
+SPEED_FIT = SpeedFitSettings()
 
 
 def speed_in_range(speed_m_s: float) -> bool:
@@ -62,7 +75,7 @@ class SpeedFit:
 
 
 def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, lateral_m: float,
-              axial_m: float, iterations: int = 3, half_window_s: float = 1.2e-6) -> SpeedFit | None:
+              axial_m: float, settings: SpeedFitSettings = SPEED_FIT) -> SpeedFit | None:
     """(x, z, c) of the waveform whose apex lies at (`lateral_m`, `axial_m`) at the frame's speed.
 
     None when the arrival times do not determine a speed in `SPEED_RANGE_M_S` (too few elements
@@ -71,8 +84,8 @@ def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, la
     xe = element_lateral_m(frame).astype(np.float64)
     fc = band.carrier_bin * frame.fs_hz / band.n_samples
     x, z, c = lateral_m, max(axial_m, 1e-3), frame.sound_speed_m_s
-    half = max(2, math.ceil(half_window_s * frame.fs_hz))
-    for _ in range(iterations):
+    half = max(2, math.ceil(settings.half_window_s * frame.fs_hz))
+    for _ in range(settings.iterations):
         dist = np.hypot(x - xe, z)
         arrival_s = dist / c
         g, common_s = aligned_waveform(iq, frame, band, arrival_s, half)
@@ -82,7 +95,7 @@ def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, la
         w = energy ** 2
         w /= float(w.max())
         residual_s = common_s - np.angle(g) / (2 * math.pi * fc)        # measured minus modelled
-        w *= _robust_weights(residual_s, w)
+        w *= _robust_weights(residual_s, w, settings.tukey_c)
         # Gauss-Newton on t_i = dist_i / c over (x, z, 1/c): linear in the slowness
         slowness = 1.0 / c
         jac = np.stack([(x - xe) / dist * slowness, z / dist * slowness, dist], axis=1)
@@ -114,12 +127,13 @@ def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, la
     except np.linalg.LinAlgError:
         return None
     var_slowness = float(cov[2, 2])
-    if not (SPEED_RANGE_M_S[0] <= c <= SPEED_RANGE_M_S[1]) or var_slowness <= 0 or rms * fc > MAX_RMS_CYCLES:
+    if not (SPEED_RANGE_M_S[0] <= c <= SPEED_RANGE_M_S[1]) or var_slowness <= 0 or rms * fc > settings.max_rms_cycles:
         return None
     return SpeedFit(x, z, c, rms, 1.0 / var_slowness)
 
 
-def _robust_weights(residual_s: npt.NDArray[np.float64], w: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+def _robust_weights(residual_s: npt.NDArray[np.float64], w: npt.NDArray[np.float64],
+                    tukey_c: float) -> npt.NDArray[np.float64]:
     """Tukey's biweight on the residuals about their weighted median.
 
     Why: where another waveform (a reflection a few millimetres away) overlaps this one on some
@@ -133,7 +147,7 @@ def _robust_weights(residual_s: npt.NDArray[np.float64], w: npt.NDArray[np.float
     order = np.argsort(dev)
     cum = np.cumsum(w[order])
     scale = max(1.4826 * float(dev[order][np.searchsorted(cum, cum[-1] / 2)]), 2e-9)
-    u = dev / (4.685 * scale)
+    u = dev / (tukey_c * scale)
     out: npt.NDArray[np.float64] = np.where(u < 1.0, np.square(1.0 - np.square(u)), 0.0)
     return out
 
@@ -166,7 +180,8 @@ def place_at_speed(lateral_m: float, axial_m: float, speed_m_s: float, new_speed
 
 
 def with_measured_speed(frame: ChannelFrame, found: list[Detection], iq: npt.NDArray[np.complex64] | None = None,
-                        band: Band | None = None, focus_first: bool = False) -> list[Detection]:
+                        band: Band | None = None, focus_first: bool = False,
+                        settings: SpeedFitSettings = SPEED_FIT) -> list[Detection]:
     """Each detection placed at the speed its own arrival times give, with that speed.
 
     A detection whose times do not determine a speed keeps the position placed with the frame's
@@ -187,7 +202,7 @@ def with_measured_speed(frame: ChannelFrame, found: list[Detection], iq: npt.NDA
         if focus_first:
             apex = fine_apex(iq, frame, band, x, z)
             x, z = apex.lateral_m, apex.axial_m
-        fit = fit_speed(iq, frame, band, x, z)
+        fit = fit_speed(iq, frame, band, x, z, settings)
         if fit is None:
             out.append(replace(d, sound_speed_m_s=math.nan))
         else:

@@ -55,8 +55,8 @@ def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: i
                   bad_input: BadInput, head_frames: int = 0, init: Path | None = None, width: int = 128,
                   head_hard_frames: int = 0) -> None:
     from hil.tracking.learned.dataset import load_manifest
+    from hil.tracking.learned.head_fit import fit_head
     from hil.tracking.learned.train import TrainConfig, train
-    from hil.tracking.learned.waveforms import fit_head
 
     try:
         load_manifest(data)

@@ -23,12 +23,9 @@ from __future__ import annotations
 import hashlib
 import io
 import os
-import statistics
 import threading
-import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -39,6 +36,7 @@ from hil.checksums import check_sidecar
 from hil.tracking.amplitude import signal_amplitude
 from hil.tracking.coherent import baseband
 from hil.tracking.detection import Detection, DetectionLabel, Detector
+from hil.tracking.learned.detector_config import CONFIG_KEY, DETECTOR_CONFIG, check_saved
 from hil.tracking.learned.model import (
     DTYPES,
     InferencePlan,
@@ -54,7 +52,7 @@ from hil.tracking.learned.model import (
 from hil.tracking.learned.waveforms import WaveformHead, locate_waveforms, placement_band, waveform_features
 from hil.tracking.sound_speed import with_measured_speed
 
-__all__ = ["MODELS_DIR", "LearnedDetector", "ProximalRule", "bench_inference", "default_weights"]
+__all__ = ["MODELS_DIR", "LearnedDetector", "ProximalRule", "default_weights"]
 
 MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
 WEIGHTS_FORMAT = "hil-learned-v1"
@@ -86,6 +84,9 @@ class LearnedDetector:
             raise ValueError(f"{path}: format is not {WEIGHTS_FORMAT!r}")
         self.config = ModelConfig.from_dict(payload["config"])
         head = payload.get("waveform_head") if use_head else None
+        if head is not None or (use_head and CONFIG_KEY in payload):
+            check_saved(path, payload.get(CONFIG_KEY))    # the head reads features made under these settings
+        self.detector_config = DETECTOR_CONFIG
         self.head = WaveformHead(head) if isinstance(head, dict) else None
         self.min_probability = min_probability
         # more network peaks when a second stage merges them (the head's, or the one being fitted)
@@ -149,7 +150,8 @@ class LearnedDetector:
             x, z = w.apex.lateral_m, w.apex.axial_m
             found.append(Detection(_LABELS[k], x, z, float(p[k]), signal_amplitude(frame, x, z)))
         found.sort(key=lambda d: -d.score)
-        return with_measured_speed(frame, found[: self.max_detections], iq, placement_band(frame))
+        return with_measured_speed(frame, found[: self.max_detections], iq, placement_band(frame),
+                                   settings=self.detector_config.speed_fit)
 
 
 class ProximalRule:
@@ -175,62 +177,3 @@ class ProximalRule:
         first = min(range(len(found)), key=lambda k: found[k].axial_m)
         return [Detection("source" if k == first else "artifact", d.lateral_m, d.axial_m, d.score, d.amplitude)
                 for k, d in enumerate(found)]
-
-
-def bench_inference(detector_names: tuple[str, ...] = ("amplitude_aware", "das"), n_frames: int = 200,
-                    seed: int = 0, threads: int = 1, rounds: int = 5,
-                    budget_s: float = 10.0, precision: str = "auto") -> dict[str, dict[str, Any]]:
-    """ms per frame (median, p95) of each detector's `detect` on Table I frames (64 x 1024), same run.
-
-    Each detector passes over the frames up to `rounds` times, and stops early once it has used
-    `budget_s` (delay-and-sum, far slower, takes one pass). Why passes: a shared machine can slow
-    down by a third or more for seconds at a time, and a pass of 200 frames takes about a second,
-    so one pass may fall wholly in such a spell; the median over the passes' frames is the typical
-    frame, and the passes' own medians, reported too, show the spells.
-
-    The learned detectors run with `threads` torch threads (with 1, as by default, their baseband
-    runs on a second thread meanwhile); for them also the network alone (batch 1, `inference_mode`).
-    """
-    from hil.tracking.registry import make_detector
-    from sim_backends.acoustics import ProbeGeometry, random_scene, render_frames
-
-    torch.set_num_threads(threads)
-    geometry = ProbeGeometry()
-    rng = np.random.default_rng(seed)
-    scenes = [random_scene(rng) for _ in range(n_frames)]
-    data = render_frames(geometry, scenes, rng)
-    frames = [ChannelFrame(data[i], geometry.fs_hz, s.sound_speed_m_s, geometry.pitch_m, 0.0, i, i, 0)
-              for i, s in enumerate(scenes)]
-    figures: dict[str, dict[str, Any]] = {}
-    for name in detector_names:
-        det = make_detector(name, precision=precision)
-        torch.set_num_threads(threads)          # after the detector's own default
-        for f in frames[:10]:
-            det.detect(f)
-        times: list[float] = []
-        passes: list[float] = []
-        start = time.perf_counter()
-        while len(passes) < max(rounds, 1) and not (passes and time.perf_counter() - start > budget_s):
-            this_pass = []
-            for f in frames:
-                t = time.perf_counter()
-                det.detect(f)
-                this_pass.append(time.perf_counter() - t)
-            passes.append(1e3 * statistics.median(this_pass))
-            times.extend(this_pass)
-        times.sort()
-        row: dict[str, Any] = {"median_ms": round(1e3 * statistics.median(times), 3),
-                               "p95_ms": round(1e3 * times[int(0.95 * (len(times) - 1))], 3),
-                               "frames": len(times), "pass_median_ms": [round(v, 3) for v in passes],
-                               "precision": getattr(det, "precision", "")}
-        if isinstance(det, LearnedDetector):
-            net = []
-            x = torch.from_numpy(data[0].astype(np.float32))[None, None]
-            with torch.inference_mode():
-                for _ in range(n_frames):
-                    t = time.perf_counter()
-                    det.forward(x)
-                    net.append(time.perf_counter() - t)
-            row["network_median_ms"] = round(1e3 * statistics.median(net), 3)
-        figures[name] = row
-    return figures

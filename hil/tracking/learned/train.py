@@ -10,7 +10,7 @@ alone writes the weights.
 The weights file is a `torch.save` dict read with `weights_only=True`:
 {"format": "hil-learned-v1", "variant", "config": ModelConfig.to_dict(), "state_dict",
 "training": {seed, epochs, steps, batch_size, lr, frames, final losses, wall_s, ...}}, to which
-`waveforms.fit_head` (the last step of `hil train`) adds "waveform_head"; beside it
+`head_fit.fit_head` (the last step of `hil train`) adds "waveform_head"; beside it
 `<file>.sha256` holds "<hex digest>  <file name>" (the `sha256sum` format).
 """
 
@@ -257,7 +257,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--init", type=Path, default=None, help="fine-tune from this weights file")
     p.add_argument("--width", type=int, default=128, help="channels of the network's temporal part")
-    from hil.tracking.learned.waveforms import HEAD_HARD_FRAMES, fit_head
+    from hil.tracking.learned.head_fit import HEAD_HARD_FRAMES, fit_head
 
     p.add_argument("--head-frames", type=int, default=8000, help="held-out frames for the waveform head (0: none)")
     p.add_argument("--head-hard-frames", type=int, default=HEAD_HARD_FRAMES,

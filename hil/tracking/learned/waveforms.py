@@ -9,7 +9,7 @@ spreads its heat along the waveform's arrival circle as a row of weak peaks. So:
    arc an earlier peak's search already covered are merged into that waveform, not re-searched;
    where two waveforms overlap (a bright reflection a few mm from its source), the brighter one
    is subtracted from the data (`coherent.without_waveform`) and the other looked for beside it:
-   at a peak's own place when its patch walked more than `WALK_M` (`_own_place`), and
+   at a peak's own place when its patch walked more than `walk_m` (`_own_place`), and
    above the strongest waveform when the network calls it an artifact with no source near it
    (`companion_search`);
 2. classification: a small head (`WaveformHead`, five MLPs with one hidden layer of 16) turns, per waveform,
@@ -24,29 +24,25 @@ spreads its heat along the waveform's arrival circle as a row of weak peaks. So:
    are probabilities: a detection's `score` is the probability of its label, which is what the
    validity rule's 0.7 means.
 
-The head is fitted after the network (`fit_head`, the last step of `hil train`) and stored in
-the weights file (`waveform_head`), so the checksum covers it.
+The head is fitted after the network (`head_fit.fit_head`, the last step of `hil train`) and stored
+in the weights file (`waveform_head`), so the checksum covers it.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 import torch
-from torch import nn
 
+from drivers import probe
 from drivers.interfaces import ChannelFrame
-from hil.tracking.amplitude import DEFAULT_CENTRE_FREQUENCY_HZ
 from hil.tracking.coherent import (
-    MATCHED_FRACTIONAL_BANDWIDTH,
     REFLECTION_SHIFTS_M,
     Apex,
-    ApexSearch,
     Band,
     baseband,
     beamform_points,
@@ -56,23 +52,18 @@ from hil.tracking.coherent import (
     reflection_coherence,
     without_waveform,
 )
+from hil.tracking.learned.detector_config import DETECTOR_CONFIG
 from hil.tracking.learned.model import ModelConfig, RawDetection, evidence_at, first_arrival_s
 
-__all__ = ["FEATURES", "HEAD_HARD_FRAMES", "Waveform", "WaveformHead", "companion_search", "fit_head", "hard_pair",
-           "locate_waveforms", "placement_band", "waveform_features"]
+__all__ = ["CLASSES", "FEATURES", "Waveform", "WaveformHead", "companion_search", "locate_waveforms",
+           "placement_band", "waveform_features"]
 
-ELEMENT_WIDTH_M = 0.25e-3         # P4-2v: the directivity the implied strength divides out
-SEARCH = ApexSearch()
-FEATURES = ("source_evidence", "artifact_evidence", "coherence", "relative_strength", "log_relative_strength",
-            "depth_behind_strongest", "outside_aperture", "axial", "peaks_merged", "other_waveforms",
-            "strongest_other", "reflection_gain", "reflection_shift", "apex_source_evidence",
-            "apex_artifact_evidence", "companion", "ahead_of_other", "behind_other", "beyond_edge_angle",
-            "from_edge")
+CONFIG = DETECTOR_CONFIG           # every tuned setting below; the weights file carries it (`detector_config`)
+SEARCH = CONFIG.search
+PLACE = CONFIG.placement
+SCALE = CONFIG.features
+FEATURES = SCALE.names
 FOCUSED = SEARCH.focused  # coherence above which a waveform counts as one
-LEAD_REACH_M = 15e-3      # other waveforms this near are asked whether one leads the other on every element
-LEAD_SLACK_M = 0.5e-3     # ... up to this much behind on some element (the fitted curves are not exact)
-LEAD_STRENGTH_RATIO = 0.4  # ... when the two are within this factor of each other's strength: a faint absorber
-#                            above the tip (the study's proximal clutter) leads it too, but is no source of it
 CLASSES = ("source", "artifact", "nothing")
 
 
@@ -98,7 +89,7 @@ def _covered(w: Waveform, d: RawDetection, frame: ChannelFrame) -> bool:
     circle (centred on the nearest array edge, radius c x first arrival): `refine_apex` searched
     all of that circle for `w`, so a later peak on it would find the same apex.
     """
-    if math.hypot(d.lateral_m - w.apex.lateral_m, d.axial_m - w.apex.axial_m) < 1.5e-3:
+    if math.hypot(d.lateral_m - w.apex.lateral_m, d.axial_m - w.apex.axial_m) < PLACE.covered_m:
         return True
     half_aperture = frame.n_channels * frame.element_pitch_m / 2
     x0, t0 = w.rough[0], w.first_arrival_s
@@ -108,16 +99,14 @@ def _covered(w: Waveform, d: RawDetection, frame: ChannelFrame) -> bool:
 
 
 def _element_lateral_m(frame: ChannelFrame) -> npt.NDArray[np.float64]:
-    n = frame.n_channels
-    xe: npt.NDArray[np.float64] = (np.arange(n, dtype=np.float64) - (n - 1) / 2) * frame.element_pitch_m
-    return xe
+    return probe.element_lateral_m(frame.n_channels, frame.element_pitch_m)
 
 
 def _receive_gain(frame: ChannelFrame, lateral_m: float, axial_m: float) -> float:
     """Sum over elements of directivity x obliquity / distance: what a unit absorber there gives."""
     dx = lateral_m - _element_lateral_m(frame)
     rho = np.maximum(np.hypot(dx, axial_m), 1e-6)
-    directivity = np.abs(np.sinc(ELEMENT_WIDTH_M * DEFAULT_CENTRE_FREQUENCY_HZ / frame.sound_speed_m_s * dx / rho))
+    directivity = np.abs(np.sinc(PLACE.element_width_m * PLACE.centre_frequency_hz / frame.sound_speed_m_s * dx / rho))
     return float(np.sum(directivity * np.maximum(axial_m / rho, 0.0) / rho))
 
 
@@ -129,7 +118,7 @@ def _implied_strength(frame: ChannelFrame, apex: Apex) -> float:
 
 def placement_band(frame: ChannelFrame) -> Band:
     """The matched band the placement beamforms in (the same for `baseband` computed ahead)."""
-    return matched_band(frame.n_samples, frame.fs_hz, DEFAULT_CENTRE_FREQUENCY_HZ, MATCHED_FRACTIONAL_BANDWIDTH)
+    return matched_band(frame.n_samples, frame.fs_hz, PLACE.centre_frequency_hz, PLACE.fractional_bandwidth)
 
 
 def locate_waveforms(frame: ChannelFrame, peaks: list[RawDetection], out: torch.Tensor,
@@ -184,12 +173,7 @@ def _beside(apex: Apex, frame: ChannelFrame, cfg: ModelConfig) -> Waveform:
     return Waveform(apex, (apex.lateral_m, apex.axial_m), t, [0.0, 0.0], 0, companion=True)
 
 
-WALK_M = 2.5e-3            # a peak's patch that ends farther than this from the peak has walked
-OWN_FOCUSED = 0.7          # ... and what focuses at the peak's place once the walked-to waveform is out
-OWN_EDGE_M = 3e-3          # peaks up to this far beyond the array's edge get the second look too
-
-
-def _nearest(found: list[Waveform], apex: Apex, within_m: float = 2e-3) -> Waveform | None:
+def _nearest(found: list[Waveform], apex: Apex, within_m: float = PLACE.same_waveform_m) -> Waveform | None:
     """The waveform already found within `within_m` of `apex`: the same waveform."""
     return next((w for w in found if math.hypot(apex.lateral_m - w.apex.lateral_m,
                                                 apex.axial_m - w.apex.axial_m) < within_m), None)
@@ -203,17 +187,17 @@ def _own_place(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, d
     source) share their patches, and `refine_apex` follows whichever focuses better; the network
     saw the other one too, and its evidence would land on the wrong waveform. With the walked-to
     waveform subtracted (`coherent.without_waveform`), a patch at the peak's place finds the other
-    one when it is there (focused to `OWN_FOCUSED`, and at least `COMPANION_RELATIVE` as bright).
-    Farther than `OWN_EDGE_M` beyond the array's edge the network's lateral reading is rough and a
+    one when it is there (focused to `PLACE.own_focused`, and at least `PLACE.companion_relative` as bright).
+    Farther than `PLACE.own_edge_m` beyond the array's edge the network's lateral reading is rough and a
     walk is what `refine_apex` is for: no second look there.
     """
     walked = math.hypot(apex.lateral_m - d.lateral_m, apex.axial_m - d.axial_m)
-    if abs(d.lateral_m) > half_aperture_m + OWN_EDGE_M or walked <= WALK_M:
+    if abs(d.lateral_m) > half_aperture_m + PLACE.own_edge_m or walked <= PLACE.walk_m:
         return None
     q = without_waveform(iq, frame, band, apex.lateral_m, apex.axial_m)
     own = fine_apex(q, frame, band, d.lateral_m, d.axial_m, SEARCH)
-    if (own.coherence < OWN_FOCUSED or own.magnitude < COMPANION_RELATIVE * apex.magnitude
-            or math.hypot(own.lateral_m - apex.lateral_m, own.axial_m - apex.axial_m) <= WALK_M):
+    if (own.coherence < PLACE.own_focused or own.magnitude < PLACE.companion_relative * apex.magnitude
+            or math.hypot(own.lateral_m - apex.lateral_m, own.axial_m - apex.axial_m) <= PLACE.walk_m):
         return None
     return own
 
@@ -230,7 +214,7 @@ def _measure(w: Waveform, iq: npt.NDArray[np.complex64], frame: ChannelFrame, ba
         w.evidence = [max(a, b) for a, b in zip(w.evidence, w.apex_evidence, strict=True)]
 
 
-def _lone_artifact(waveforms: list[Waveform], reach_m: float = 15e-3) -> Waveform | None:
+def _lone_artifact(waveforms: list[Waveform], reach_m: float = PLACE.lone_reach_m) -> Waveform | None:
     """The strongest focused waveform, when the network calls it an artifact and no focused waveform
     it calls a source lies within `reach_m`: a reflection whose source the network did not find."""
     focused = [w for w in waveforms if w.apex.coherence >= FOCUSED]
@@ -244,14 +228,6 @@ def _lone_artifact(waveforms: list[Waveform], reach_m: float = 15e-3) -> Wavefor
            for w in focused):
         return None
     return top
-
-
-COMPANION_LATERAL_M = 7e-3          # the search box about the waveform: ±7 mm lateral,
-COMPANION_AXIAL_M = (-8e-3, 0.5e-3)  # 8 mm shallower to 0.5 mm deeper (a source is never deeper than its reflection)
-COMPANION_STEP_M = 0.5e-3
-COMPANION_RELATIVE = 0.3            # a companion's image peak against the waveform's (the residue is fainter)
-COMPANION_STRENGTH = 0.5            # ... and its implied strength: a source is not much fainter than its reflection
-#                                     (Table I: 0.7-1.1 against at most 1.05); faint clutter above is not one
 
 
 def companion_search(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, w: Waveform) -> Apex | None:
@@ -269,18 +245,20 @@ def companion_search(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: B
     residues passed that; rendered whole, 59 of the 85 sources within 8 mm of it were found).
     """
     q = without_waveform(iq, frame, band, w.apex.lateral_m, w.apex.axial_m, w.reflection[1])
-    xs = w.apex.lateral_m + np.arange(-COMPANION_LATERAL_M, COMPANION_LATERAL_M + 1e-9, COMPANION_STEP_M)
-    zs = w.apex.axial_m + np.arange(COMPANION_AXIAL_M[0], COMPANION_AXIAL_M[1] + 1e-9, COMPANION_STEP_M)
-    zs = zs[zs > 2e-3]
+    xs = w.apex.lateral_m + np.arange(-PLACE.companion_lateral_m, PLACE.companion_lateral_m + 1e-9,
+                                      PLACE.companion_step_m)
+    zs = w.apex.axial_m + np.arange(PLACE.companion_axial_m[0], PLACE.companion_axial_m[1] + 1e-9,
+                                    PLACE.companion_step_m)
+    zs = zs[zs > PLACE.companion_min_axial_m]
     if zs.size == 0:
         return None
     lat, ax = np.meshgrid(xs, zs)
-    image = beamform_points(q, frame, band, lat, ax, element_step=2)
+    image = beamform_points(q, frame, band, lat, ax, element_step=PLACE.companion_element_step)
     k = int(np.argmax(image))
     apex = fine_apex(q, frame, band, float(lat.flat[k]), float(ax.flat[k]), SEARCH)
-    if apex.coherence < FOCUSED or apex.magnitude < COMPANION_RELATIVE * w.apex.magnitude:
+    if apex.coherence < FOCUSED or apex.magnitude < PLACE.companion_relative * w.apex.magnitude:
         return None
-    return apex if _implied_strength(frame, apex) >= COMPANION_STRENGTH * w.strength else None
+    return apex if _implied_strength(frame, apex) >= PLACE.companion_strength * w.strength else None
 
 
 def _lead_m(a: Waveform, b: Waveform, element_lateral_m: npt.NDArray[np.float64]) -> float:
@@ -296,10 +274,10 @@ def _lead_m(a: Waveform, b: Waveform, element_lateral_m: npt.NDArray[np.float64]
 
 def _leads(a: Waveform, b: Waveform, element_lateral_m: npt.NDArray[np.float64]) -> float:
     """1 when `a` leads `b` on every element (as a source leads its reflection), 0 when it falls
-    `LEAD_SLACK_M` behind somewhere, linear between. The margin itself says little: where an
+    `PLACE.lead_slack_m` behind somewhere, linear between. The margin itself says little: where an
     element lies on the line from the reflector through the source the lead is 0 however far
     apart they are, so the sign is the feature."""
-    return min(max(_lead_m(a, b, element_lateral_m) / LEAD_SLACK_M + 1.0, 0.0), 1.0)
+    return min(max(_lead_m(a, b, element_lateral_m) / PLACE.lead_slack_m + 1.0, 0.0), 1.0)
 
 
 def _arrival_path_m(w: Waveform, element_lateral_m: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
@@ -319,7 +297,9 @@ def _edge_position(apex: Apex, half_aperture_m: float) -> tuple[float, float]:
     first kind the doubt the second earns (P(nothing) up to 0.98 for a tip placed within 0.05 mm).
     """
     beyond_m = abs(apex.lateral_m) - half_aperture_m
-    return (min(max(beyond_m / max(apex.axial_m, 1e-3), 0.0), 3.0), min(max(beyond_m / 10e-3, -1.0), 3.0))
+    lo, hi = SCALE.edge_range
+    return (min(max(beyond_m / max(apex.axial_m, 1e-3), 0.0), SCALE.edge_angle_max),
+            min(max(beyond_m / SCALE.edge_scale_m, lo), hi))
 
 
 def waveform_features(frame: ChannelFrame, waveforms: list[Waveform]) -> npt.NDArray[np.float32]:
@@ -335,29 +315,22 @@ def waveform_features(frame: ChannelFrame, waveforms: list[Waveform]) -> npt.NDA
         rel = w.strength / top
         others = [o.strength / top for o in waveforms if o is not w and o.apex.coherence >= FOCUSED]
         near = [o for o in waveforms if o is not w and o.apex.coherence >= FOCUSED
-                and math.hypot(o.apex.lateral_m - w.apex.lateral_m, o.apex.axial_m - w.apex.axial_m) <= LEAD_REACH_M
-                and LEAD_STRENGTH_RATIO * w.strength <= o.strength <= w.strength / LEAD_STRENGTH_RATIO]
+                and math.hypot(o.apex.lateral_m - w.apex.lateral_m,
+                               o.apex.axial_m - w.apex.axial_m) <= PLACE.lead_reach_m
+                and PLACE.lead_strength_ratio * w.strength <= o.strength <= w.strength / PLACE.lead_strength_ratio]
         ahead = max((_leads(w, o, xe) for o in near), default=0.0)
         behind = max((_leads(o, w, xe) for o in near), default=0.0)
         rows.append([
-            w.evidence[0], w.evidence[1], w.apex.coherence, rel, math.log(max(rel, 1e-3)),
-            float(np.clip((w.apex.axial_m - strongest.apex.axial_m) / 10e-3, -2.0, 2.0)),
-            float(abs(w.apex.lateral_m) > half_aperture), w.apex.axial_m / 0.1, min(w.peaks, 6) / 6,
-            min(len(others), 3) / 3, max(others, default=0.0), w.reflection[0], w.reflection[1] / 15e-3,
+            w.evidence[0], w.evidence[1], w.apex.coherence, rel, math.log(max(rel, SCALE.log_strength_floor)),
+            float(np.clip((w.apex.axial_m - strongest.apex.axial_m) / SCALE.depth_scale_m, -SCALE.depth_clip,
+                          SCALE.depth_clip)),
+            float(abs(w.apex.lateral_m) > half_aperture), w.apex.axial_m / SCALE.axial_scale_m,
+            min(w.peaks, SCALE.peaks_cap) / SCALE.peaks_cap, min(len(others), SCALE.others_cap) / SCALE.others_cap,
+            max(others, default=0.0), w.reflection[0], w.reflection[1] / SCALE.reflection_shift_scale_m,
             *w.apex_evidence, float(w.companion), ahead, behind,
             *_edge_position(w.apex, half_aperture),
         ])
     return np.asarray(rows, dtype=np.float32)
-
-
-class _Mlp(nn.Module):
-    def __init__(self, n_in: int, hidden: int = 16) -> None:
-        super().__init__()
-        self.net = nn.Sequential(nn.Linear(n_in, hidden), nn.Tanh(), nn.Linear(hidden, len(CLASSES)))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out: torch.Tensor = self.net(x)
-        return out
 
 
 class WaveformHead:
@@ -392,130 +365,3 @@ class WaveformHead:
             total += e / e.sum(axis=1, keepdims=True)
         out: npt.NDArray[np.float32] = (total / len(self.members)).astype(np.float32)
         return out
-
-
-def _targets(frame_labels: list[tuple[int, float, float]], waveforms: list[Waveform], match_m: float) -> list[int]:
-    """Per waveform: 0 (source) when a source label lies within `match_m`, else 1 (artifact) when an
-    artifact's does, else 2 (nothing).
-
-    A source takes precedence over a nearer artifact: a reflection whose apex falls within a few
-    millimetres of its source merges with the source's waveform, and a detection there has found
-    the source. That is how the evaluation scores it too (an artifact is chosen as the tip only
-    when the tip is not also within `match_mm` of the source).
-    """
-    out = []
-    for w in waveforms:
-        near = {cls for cls, x, z in frame_labels
-                if math.hypot(w.apex.lateral_m - x, w.apex.axial_m - z) <= match_m}
-        out.append(0 if 0 in near else 1 if 1 in near else 2)        # the indices of CLASSES
-    return out
-
-
-HARD_AMPLITUDE = 0.77      # the hard stratum of the head's data: a reflection this bright (Table I's bright 5 %) ...
-HARD_WITHIN_M = 8e-3       # ... whose apex lies this near its source
-HEAD_HARD_FRAMES = 6000    # `hil train`'s and `--head-only`'s default number of them
-
-
-def hard_pair(labels: list[tuple[int, float, float, float]]) -> bool:
-    """Whether a frame's (class, lateral, axial, amplitude) labels hold a bright reflection near its source."""
-    sources = [(x, z) for cls, x, z, _ in labels if cls == 0]
-    return any(cls == 1 and amp >= HARD_AMPLITUDE and any(math.hypot(x - sx, z - sz) <= HARD_WITHIN_M
-                                                         for sx, sz in sources)
-               for cls, x, z, amp in labels)
-
-
-def fit_head(weights: Path, n_frames: int = 8000, seed: int = 777, match_mm: float = 2.0, hidden: int = 16,
-             steps: int = 1500, n_members: int = 5, hard_frames: int = 0) -> dict[str, Any]:
-    """Fit the waveform head on `n_frames` held-out frames of the file's variant; store it in the file.
-
-    Frames are rendered with seed `seed` (not a training seed); the network runs with the
-    detector's own settings; a waveform's target is the class of the label within `match_mm`
-    of its apex, or "nothing". The head (and the `.sha256`) are rewritten in place.
-
-    `hard_frames`: that many more frames from the hard stratum (`hard_pair`: a bright reflection
-    within `HARD_WITHIN_M` of its source), drawn from the same scenes by rejection. About 1 % of
-    Table I frames are such, so `n_frames` alone holds a few dozen, and there the head's answer
-    depends on the fit. The stratum's frames are weighted so that together they count as much as
-    the stratum's share of the `n_frames` (stratified sampling): the head is fitted to the same
-    distribution, with ten times the data where it is hardest.
-    """
-    from hil.tracking.learned.dataset import render_shard, scene_labels
-    from hil.tracking.learned.detector import LearnedDetector
-    from hil.tracking.learned.train import sha256_of
-    from hil.tracking.sound_speed import place_at_speed
-    from sim_backends.acoustics import ProbeGeometry, Scene
-
-    def in_stratum(scene: Scene) -> bool:
-        return hard_pair([(cls, x, z, amp) for cls, x, z, amp, _ in scene_labels(scene)])
-
-    sidecar = weights.with_name(weights.name + ".sha256")
-    # checks the file against its .sha256; float32 whatever the CPU: the shipped heads were fitted
-    # on float32 evidence, and a refit reproduces them on any machine
-    det = LearnedDetector(weights, use_head=False, precision="float32")
-    shards = [render_shard(ProbeGeometry(), det.config.variant, seed, 0, n_frames)]
-    if hard_frames > 0:
-        shards.append(render_shard(ProbeGeometry(), det.config.variant, seed, 1, hard_frames, keep=in_stratum))
-    xs: list[npt.NDArray[np.float32]] = []
-    ys: list[int] = []
-    row_in_stratum: list[bool] = []                         # per waveform: its frame is in the hard stratum
-    natural_in_stratum = 0
-    for k, shard in enumerate(shards):
-        for f in range(shard.n_frames):
-            frame = ChannelFrame(shard.channel_data[f], shard.fs_hz, shard.header_speed_m_s(f),
-                                 shard.element_pitch_m, float(shard.t0_s[f]), f, f, 0)
-            out, peaks = det.network(frame)
-            waves = locate_waveforms(frame, peaks, out, det.config)
-            rows = shard.labels_of(f)
-            # the waveforms lie where the header's speed puts them: the labels are moved there too
-            xe = _element_lateral_m(frame)
-            medium = float(shard.sound_speed_m_s[f])
-            labels = [(int(shard.label_class[r]),
-                       *place_at_speed(float(shard.label_lateral_m[r]), float(shard.label_axial_m[r]), medium,
-                                       frame.sound_speed_m_s, xe)) for r in rows]
-            hard = hard_pair([(c, x, z, float(shard.label_amplitude[r])) for (c, x, z), r in zip(labels, rows,
-                                                                                                 strict=True)])
-            natural_in_stratum += int(hard and k == 0)
-            xs.append(waveform_features(frame, waves))
-            ys.extend(_targets(labels, waves, match_mm * 1e-3))
-            row_in_stratum.extend([hard] * len(waves))
-    stratum_weight = natural_in_stratum / (natural_in_stratum + hard_frames) if hard_frames > 0 else 1.0
-    w = np.where(np.asarray(row_in_stratum, dtype=bool), stratum_weight, 1.0).astype(np.float32)
-    x = np.concatenate(xs)
-    y = np.asarray(ys, dtype=np.int64)
-    if y.size < 20 or np.bincount(y, minlength=3)[0] < 10:
-        raise ValueError(f"{weights}: the network found {y.size} waveforms ({int((y == 0).sum())} sources) in "
-                         f"{n_frames} held-out frames, too few to fit the waveform head: train it longer")
-    mean, std = x.mean(axis=0), np.maximum(x.std(axis=0), 1e-6)
-    xt, yt, wt = torch.from_numpy((x - mean) / std), torch.from_numpy(y), torch.from_numpy(w)
-    rng = np.random.default_rng(seed)
-    members, losses = [], []
-
-    def weighted_loss(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-        return (nn.functional.cross_entropy(logits, target, reduction="none") * weight).sum() / weight.sum()
-
-    for k in range(n_members):
-        torch.manual_seed(seed + k)
-        sample = torch.from_numpy(rng.integers(0, y.size, y.size))      # bootstrap
-        mlp = _Mlp(x.shape[1], hidden)
-        opt = torch.optim.Adam(mlp.parameters(), lr=1e-2, weight_decay=1e-4)
-        for _ in range(steps):
-            opt.zero_grad()
-            loss = weighted_loss(mlp(xt[sample]), yt[sample], wt[sample])
-            loss.backward()  # type: ignore[no-untyped-call]
-            opt.step()
-        with torch.no_grad():
-            losses.append(float(weighted_loss(mlp(xt), yt, wt)))
-        members.append({name: v.detach().tolist() for name, v in mlp.state_dict().items()})
-    state = {"features": list(FEATURES), "classes": list(CLASSES), "hidden": hidden,
-             "mean": mean.tolist(), "std": std.tolist(), "members": members,
-             "frames": n_frames, "hard_frames": hard_frames, "hard_in_frames": natural_in_stratum,
-             "seed": seed, "match_mm": match_mm, "waveforms": int(y.size),
-             "class_counts": np.bincount(y, minlength=3).tolist(), "log_loss": round(float(np.mean(losses)), 4)}
-    payload = torch.load(weights, map_location="cpu", weights_only=True)
-    payload.pop("score_calibration", None)   # the isotonic map of earlier files: the head replaces it
-    payload["waveform_head"] = state
-    torch.save(payload, weights)
-    digest = sha256_of(weights)
-    sidecar.write_text(f"{digest}  {weights.name}\n")
-    keys = ("frames", "hard_frames", "hard_in_frames", "seed", "waveforms", "class_counts", "log_loss")
-    return {k: state[k] for k in keys} | {"sha256": digest}

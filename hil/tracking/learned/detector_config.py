@@ -1,0 +1,146 @@
+"""`DetectorConfig`: every tuned setting of the learned detector's placement, head and speed fit, in one place.
+
+Why one frozen, versioned config saved with the weights: the waveform head is fitted to the
+features the placement computes, so a change to any setting here (a search radius, a feature's
+scaling) silently changes what the shipped head reads. The weights file carries the config the
+head was fitted under (`detector_config`: version, digest, settings), and the detector refuses a
+file whose config is not this code's (`check_saved`), naming both digests. Changing a setting
+means bumping `VERSION` or refitting the head (`python -m hil.tracking.learned.train --head-only`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from drivers.probe import P4_2V
+from hil.tracking.coherent import MATCHED_FRACTIONAL_BANDWIDTH, ApexSearch
+from hil.tracking.sound_speed import SPEED_FIT, SpeedFitSettings
+
+__all__ = [
+    "CONFIG_KEY",
+    "DETECTOR_CONFIG",
+    "DetectorConfig",
+    "FeatureSettings",
+    "HeadFitSettings",
+    "PlacementSettings",
+    "check_saved",
+]
+
+VERSION = 1
+CONFIG_KEY = "detector_config"      # the weights file's key
+
+FEATURE_NAMES = (
+    "source_evidence", "artifact_evidence", "coherence", "relative_strength", "log_relative_strength",
+    "depth_behind_strongest", "outside_aperture", "axial", "peaks_merged", "other_waveforms",
+    "strongest_other", "reflection_gain", "reflection_shift", "apex_source_evidence",
+    "apex_artifact_evidence", "companion", "ahead_of_other", "behind_other", "beyond_edge_angle",
+    "from_edge")
+
+
+@dataclass(frozen=True)
+class PlacementSettings:
+    """How network peaks become waveforms (`waveforms.locate_waveforms`)."""
+
+    element_width_m: float = P4_2V.element_width_m        # the directivity the implied strength divides out
+    centre_frequency_hz: float = P4_2V.centre_frequency_hz
+    fractional_bandwidth: float = MATCHED_FRACTIONAL_BANDWIDTH   # the matched band placement beamforms in
+    covered_m: float = 1.5e-3          # a later peak this near a waveform's apex leads back to it
+    same_waveform_m: float = 2e-3      # apexes this near are one waveform
+    walk_m: float = 2.5e-3             # a peak's patch that ends farther than this from the peak has walked
+    own_focused: float = 0.7           # ... and what focuses at the peak's place once the walked-to waveform is out
+    own_edge_m: float = 3e-3           # peaks up to this far beyond the array's edge get the second look too
+    lone_reach_m: float = 15e-3        # a source this near an artifact-called waveform: it is not alone
+    companion_lateral_m: float = 7e-3  # the search box about the waveform: ±7 mm lateral,
+    companion_axial_m: tuple[float, float] = (-8e-3, 0.5e-3)   # 8 mm shallower to 0.5 mm deeper
+    companion_step_m: float = 0.5e-3
+    companion_min_axial_m: float = 2e-3   # no box rows shallower than this
+    companion_element_step: int = 2       # the box's image sums every 2nd element
+    companion_relative: float = 0.3    # a companion's image peak against the waveform's (the residue is fainter)
+    companion_strength: float = 0.5    # ... and its implied strength: a source is not much fainter than its
+    #                                    reflection (Table I: 0.7-1.1 against at most 1.05); faint clutter is not one
+    lead_reach_m: float = 15e-3        # other waveforms this near are asked whether one leads the other
+    lead_slack_m: float = 0.5e-3       # ... up to this much behind on some element (the fitted curves are not exact)
+    lead_strength_ratio: float = 0.4   # ... when the two are within this factor of each other's strength
+
+
+@dataclass(frozen=True)
+class FeatureSettings:
+    """The head's inputs (`waveforms.waveform_features`): their names, in order, and their scalings."""
+
+    names: tuple[str, ...] = FEATURE_NAMES
+    log_strength_floor: float = 1e-3
+    depth_scale_m: float = 10e-3       # depth behind the strongest, in this unit ...
+    depth_clip: float = 2.0            # ... clipped to ±this
+    axial_scale_m: float = 0.1
+    peaks_cap: int = 6                 # merged peaks, counted up to this, over it
+    others_cap: int = 3                # other focused waveforms, likewise
+    reflection_shift_scale_m: float = 15e-3
+    edge_angle_max: float = 3.0        # beyond the edge over the depth, clipped to [0, this]
+    edge_scale_m: float = 10e-3        # signed distance from the edge, in this unit ...
+    edge_range: tuple[float, float] = (-1.0, 3.0)   # ... clipped to this
+
+
+@dataclass(frozen=True)
+class HeadFitSettings:
+    """The hard stratum of the head's data (`head_fit.hard_pair`)."""
+
+    hard_amplitude: float = 0.77       # a reflection this bright (Table I's bright 5 %) ...
+    hard_within_m: float = 8e-3        # ... whose apex lies this near its source
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    version: int = VERSION
+    search: ApexSearch = field(default_factory=ApexSearch)
+    placement: PlacementSettings = field(default_factory=PlacementSettings)
+    features: FeatureSettings = field(default_factory=FeatureSettings)
+    speed_fit: SpeedFitSettings = SPEED_FIT
+    head_fit: HeadFitSettings = field(default_factory=HeadFitSettings)
+
+    def settings(self) -> dict[str, Any]:
+        """Every field as plain JSON values (tuples as lists): what the weights file stores."""
+        out: dict[str, Any] = json.loads(json.dumps(asdict(self)))
+        return out
+
+    def digest(self) -> str:
+        return settings_digest(self.settings())
+
+    def saved(self) -> dict[str, Any]:
+        """The weights file's `detector_config` entry."""
+        return {"version": self.version, "digest": self.digest(), "settings": self.settings()}
+
+
+def settings_digest(settings: Any) -> str:
+    """sha256 of the settings' canonical JSON (sorted keys, floats as Python writes them)."""
+    text = json.dumps(settings, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+DETECTOR_CONFIG = DetectorConfig()
+
+
+def check_saved(path: Path, saved: object, expected: DetectorConfig = DETECTOR_CONFIG) -> None:
+    """Raise ValueError unless a weights file's `detector_config` is `expected`'s.
+
+    The found digest is computed from the saved settings themselves, not read from the file, so
+    an edited setting is caught even where the stored digest was left as it was.
+    """
+    want = expected.digest()
+    if not isinstance(saved, dict) or not isinstance(saved.get("settings"), dict):
+        raise ValueError(f"{path}: no {CONFIG_KEY} (expected version {expected.version}, digest {want}): "
+                         "the waveform head was fitted under unknown settings; refit it "
+                         "(python -m hil.tracking.learned.train --head-only --out <file>)")
+    version = saved.get("version")
+    try:
+        found = settings_digest(saved["settings"])
+    except (TypeError, ValueError):
+        found = "unreadable"
+    if version != expected.version or found != want:
+        raise ValueError(f"{path}: {CONFIG_KEY} version {version}, digest {found} is not this code's "
+                         f"version {expected.version}, digest {want}: the waveform head was fitted under other "
+                         "placement or feature settings; refit it "
+                         "(python -m hil.tracking.learned.train --head-only --out <file>)")

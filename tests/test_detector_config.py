@@ -1,0 +1,93 @@
+"""The learned detector's one config: saved with the weights, checked at load."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+
+from hil.tracking.learned.detector import LearnedDetector, default_weights
+from hil.tracking.learned.detector_config import (
+    CONFIG_KEY,
+    DETECTOR_CONFIG,
+    DetectorConfig,
+    FeatureSettings,
+    PlacementSettings,
+)
+from hil.tracking.learned.waveforms import FEATURES, PLACE, SCALE, SEARCH
+from hil.tracking.sound_speed import SPEED_FIT
+
+
+def _rewrite(tmp_path: Path, edit: Any) -> Path:
+    """A copy of the shipped amplitude_aware weights with `edit(payload)` applied and a matching .sha256."""
+    payload = torch.load(default_weights("amplitude_aware"), map_location="cpu", weights_only=True)
+    edit(payload)
+    path = tmp_path / "edited.pt"
+    torch.save(payload, path)
+    path.with_name(path.name + ".sha256").write_text(f"{hashlib.sha256(path.read_bytes()).hexdigest()}  {path.name}\n")
+    return path
+
+
+@pytest.mark.parametrize("variant", ["amplitude_aware", "point_source"])
+def test_the_shipped_models_carry_this_codes_config_and_load(variant: str) -> None:
+    payload = torch.load(default_weights(variant), map_location="cpu", weights_only=True)
+    saved = payload[CONFIG_KEY]
+    assert saved["version"] == DETECTOR_CONFIG.version
+    assert saved["digest"] == DETECTOR_CONFIG.digest()
+    assert saved["settings"]["features"]["names"] == list(FEATURES)
+    det = LearnedDetector(default_weights(variant), precision="float32")
+    assert det.head is not None and det.detector_config == DETECTOR_CONFIG
+
+
+def test_the_inference_path_reads_its_settings_from_the_config() -> None:
+    assert SEARCH is DETECTOR_CONFIG.search and PLACE is DETECTOR_CONFIG.placement
+    assert SCALE is DETECTOR_CONFIG.features and DETECTOR_CONFIG.speed_fit is SPEED_FIT
+
+
+def test_a_changed_setting_in_the_file_is_refused_naming_both_digests(tmp_path: Path) -> None:
+    def edit(payload: dict[str, Any]) -> None:
+        payload[CONFIG_KEY]["settings"]["placement"]["walk_m"] = 3e-3     # the stored digest left as it was
+
+    path = _rewrite(tmp_path, edit)
+    changed = DetectorConfig(placement=dataclasses.replace(PlacementSettings(), walk_m=3e-3))
+    with pytest.raises(ValueError) as err:
+        LearnedDetector(path, precision="float32")
+    message = str(err.value)
+    assert str(path) in message
+    assert DETECTOR_CONFIG.digest() in message and changed.digest() in message
+
+
+def test_another_version_is_refused(tmp_path: Path) -> None:
+    def edit(payload: dict[str, Any]) -> None:
+        payload[CONFIG_KEY]["version"] = DETECTOR_CONFIG.version + 1
+
+    with pytest.raises(ValueError, match=r"version 2, digest [0-9a-f]{64} is not this code's version 1"):
+        LearnedDetector(_rewrite(tmp_path, edit), precision="float32")
+
+
+def test_a_head_without_a_config_is_refused_but_the_network_alone_loads(tmp_path: Path) -> None:
+    path = _rewrite(tmp_path, lambda payload: payload.pop(CONFIG_KEY))
+    with pytest.raises(ValueError, match=f"no {CONFIG_KEY} .*digest {DETECTOR_CONFIG.digest()}"):
+        LearnedDetector(path, precision="float32")
+    assert LearnedDetector(path, use_head=False, precision="float32").head is None   # what a head refit loads
+
+
+def test_every_setting_is_in_the_digest() -> None:
+    """A feature's scaling, a placement setting, the speed fit's: each changes the digest; equal configs agree."""
+    base = DETECTOR_CONFIG.digest()
+    assert DetectorConfig().digest() == base
+    variants = [
+        DetectorConfig(features=dataclasses.replace(FeatureSettings(), depth_scale_m=11e-3)),
+        DetectorConfig(features=dataclasses.replace(FeatureSettings(), names=FEATURES[:-1])),
+        DetectorConfig(placement=dataclasses.replace(PlacementSettings(), companion_axial_m=(-8e-3, 1e-3))),
+        DetectorConfig(speed_fit=dataclasses.replace(SPEED_FIT, tukey_c=4.0)),
+        DetectorConfig(search=dataclasses.replace(DETECTOR_CONFIG.search, radial_m=2.5e-3)),
+    ]
+    digests = {v.digest() for v in variants}
+    assert base not in digests and len(digests) == len(variants)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        DETECTOR_CONFIG.placement.walk_m = 1.0  # type: ignore[misc]
