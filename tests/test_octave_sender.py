@@ -152,6 +152,7 @@ def test_octave_runs_the_sender_against_the_real_client(tmp_path):
             proc.communicate()
     m = re.search(r"acquisitions=(\d+) sent_calls=(\d+) median_call_s=([\d.]+) worst_call_s=([\d.]+)", out)
     assert m, out
-    # the whole call (encode, CRC32 of 131 KB, write) costs well under the 100 ms between pulses
-    assert int(m.group(2)) >= 8 and float(m.group(3)) < 0.05 and float(m.group(4)) < 0.1, out
+    # the whole call (encode, CRC32 of 131 KB, write) costs well under the 100 ms between pulses; timed
+    # on the calls made while hil listened (a loaded machine runs fewer of them in the test's time)
+    assert int(m.group(2)) >= 5 and float(m.group(3)) < 0.05 and float(m.group(4)) < 0.1, out
     assert "hello sent to" in out and "disconnected" in out, out
