@@ -314,6 +314,11 @@ ASSUMED_SPEED_HELP = ("the sound speed the frames' headers carry, m/s (what a Va
 @app.command()
 def dataset(
     out: Annotated[Path, typer.Option(help="dataset folder to write (manifest.json + .npz shards)")],
+    runs: Annotated[list[Path] | None, typer.Argument(metavar="[RUN]...", help="with --from-recordings: run "
+                                                      "folders or .mcap recordings")] = None,
+    from_recordings: Annotated[bool, typer.Option("--from-recordings", help="label the frames of calibrated "
+                                                  "recordings (the robot's tip at each pulse) instead of "
+                                                  "rendering")] = False,
     frames: Annotated[int, typer.Option(help="number of frames")] = 20000,
     seed: Annotated[int, typer.Option(help="random seed (shard k uses default_rng([seed, k]))")] = 0,
     variant: Annotated[str, typer.Option(help="amplitude_aware (Table I) or point_source (0.1 mm)")] = (
@@ -321,15 +326,21 @@ def dataset(
     shard_frames: Annotated[int, typer.Option(help="frames per shard")] = 2000,
     assumed_sound_speed: Annotated[float, typer.Option(help=ASSUMED_SPEED_HELP)] = 1540.0,
 ) -> None:
-    """Render a simulated training or test set for the learned detector."""
-    from hil.tracking.learned.commands import dataset_command
+    """Render a simulated training or test set for the learned detector, or label recorded runs."""
+    from hil.tracking.learned.commands import dataset_command, recorded_dataset_command
 
+    if from_recordings:
+        recorded_dataset_command(list(runs or []), out, shard_frames, console, _bad_input)
+        return
+    if runs:
+        raise _bad_input(f"{runs[0]}: recordings are read only with --from-recordings")
     dataset_command(out, frames, seed, variant, shard_frames, console, _bad_input, assumed_sound_speed)
 
 
 @app.command()
 def train(
-    data: Annotated[Path, typer.Option(help="dataset folder (hil dataset)")],
+    data: Annotated[list[Path], typer.Option(help="dataset folder (hil dataset); repeat it for more, recorded "
+                                             "ones (hil dataset --from-recordings) included")],
     out: Annotated[Path, typer.Option(help="weights file to write (.pt; a .sha256 is written beside it)")],
     seed: Annotated[int, typer.Option(help="random seed")] = 0,
     epochs: Annotated[float, typer.Option(help="passes over the data (fractions allowed)")] = 4.0,
@@ -343,12 +354,23 @@ def train(
                                                   "(weighted to their share)")] = 6000,   # waveforms.HEAD_HARD_FRAMES
     init: Annotated[Path | None, typer.Option(help="fine-tune: start from this weights file's network")] = None,
     width: Annotated[int, typer.Option(help="channels of the network's temporal part (cost goes as width^2)")] = 128,
+    sim_data: Annotated[list[Path] | None, typer.Option(help="simulated dataset(s) mixed with recorded --data "
+                                                        "(fine-tuning)")] = None,
+    sim_frames: Annotated[int, typer.Option(help="also render this many Table I frames to mix in")] = 0,
+    sim_seed: Annotated[int, typer.Option(help="seed of the rendered Table I frames")] = 2,
+    recorded_fraction: Annotated[float, typer.Option(help="share of recorded frames in each batch when both kinds "
+                                                     "are given")] = 0.5,
+    head_recorded_match_mm: Annotated[float, typer.Option(help="a waveform this near a recorded label is the tip "
+                                                          "(head fit)")] = 3.0,
 ) -> None:
-    """Train the learned detector (CUDA when available; DDP when launched by torchrun), then its waveform head."""
+    """Train or fine-tune the learned detector (CUDA when available; DDP when launched by torchrun), then its head."""
     from hil.tracking.learned.commands import train_command
 
-    train_command(data, out, seed, epochs, batch_size, lr, max_frames, threads, checkpoint_every, console,
-                  _bad_input, head_frames, init, width, head_hard_frames)
+    extra = tuple(data[1:]) + tuple(sim_data or ())
+    train_command(data[0], out, seed, epochs, batch_size, lr, max_frames, threads, checkpoint_every, console,
+                  _bad_input, head_frames, init, width, head_hard_frames, extra_data=extra, sim_frames=sim_frames,
+                  sim_seed=sim_seed, recorded_fraction=recorded_fraction,
+                  head_recorded_match_mm=head_recorded_match_mm)
 
 
 @app.command()
@@ -520,9 +542,9 @@ def replay(
         raise _bad_input(str(exc)) from None
     validity = {k: v for k, v in (("min_score", min_score), ("window_frames", window_frames),
                                   ("max_motion_mm", max_motion_mm)) if v is not None}
-    from hil.tracking.exported import is_exported
+    from hil.tracking.registry import is_detector_file
 
-    tag = Path(detector).stem if detector and is_exported(detector) else detector or "same"
+    tag = Path(detector).stem if detector and is_detector_file(detector) else detector or "same"
     out_dir = out or source.parent.with_name(f"{source.parent.name}-replay-{tag}")
     t0 = time.perf_counter()
     with Progress(TextColumn("[bold]replaying"), BarColumn(), TextColumn("{task.completed}/{task.total} frames"),

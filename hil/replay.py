@@ -112,7 +112,7 @@ def replay_run(source: Path, out_dir: Path, detector: str | None = None,
                progress: Callable[[int, int], None] | None = None, precision: str | None = None) -> dict[str, Any]:
     """Re-track a recording into OUT/recording.mcap (+ report.json, recording.rrd); the report.
 
-    `detector` names a registered detector (default: the recorded one); `validity` overrides
+    `detector` names a registered detector or a `.pt` / `.pt2` file (default: the recorded one); `validity` overrides
     fields of `tracking.validity` (window_frames, min_score, max_motion_mm). `precision`: the
     learned network's arithmetic; by default the one the run recorded (the recorded detector on
     another machine then computes as the run did), else the protocol's.
@@ -122,8 +122,7 @@ def replay_run(source: Path, out_dir: Path, detector: str | None = None,
     from hil.recording.writer import Recorder
     from hil.rerun_log import write_rrd_beside
     from hil.scoring import score_recording, write_report
-    from hil.tracking.exported import is_exported
-    from hil.tracking.registry import make_detector
+    from hil.tracking.registry import is_detector_file, make_detector
     from hil.tracking.tracker import Tracker
 
     source = Path(source)
@@ -134,7 +133,7 @@ def replay_run(source: Path, out_dir: Path, detector: str | None = None,
     tracking = protocol.tracking
     if detector is not None:
         tracking = tracking.model_copy(update={"detector": detector})
-    elif is_exported(tracking.detector):
+    elif is_detector_file(tracking.detector):
         # the protocol names the program relative to a protocol file the recording does not hold;
         # the run recorded where it was
         tracking = tracking.model_copy(update={"detector": metadata.get("hil.run", {}).get("detector", "")})

@@ -1,4 +1,9 @@
-"""Detectors by name, as a protocol file names them; or a `torch.export` program by its path (`exported.py`)."""
+"""Detectors by name, as a protocol file names them; or a file by its path: a `torch.export` program
+(`.pt2`, `exported.py`), or a weights file that `hil train` wrote (`.pt`, with its `.sha256` beside it).
+
+A weights file given by path must have its `.sha256`: it is the file's identity in every recording
+made with it, and a file without one (copied without it, or edited) is refused before anything moves.
+"""
 
 from __future__ import annotations
 
@@ -52,14 +57,49 @@ DETECTORS: dict[str, Callable[[str], Detector]] = {
 }
 
 
+WEIGHTS_SUFFIX = ".pt"
+
+
+def is_weights_file(name: str) -> bool:
+    """Whether a detector name is a path to a weights file of `hil train` rather than a registered name."""
+    return name.lower().endswith(WEIGHTS_SUFFIX)
+
+
+def is_detector_file(name: str) -> bool:
+    """Whether a detector name is a path (a `.pt` weights file or a `.pt2` program)."""
+    from hil.tracking.exported import is_exported
+
+    return is_weights_file(name) or is_exported(name)
+
+
+def _weights_file(path: Path, precision: str) -> Detector:
+    from hil.tracking.learned.detector import LearnedDetector
+
+    path = path.resolve()
+    if not path.is_file():
+        raise ConfigError(f"tracking.detector: {path}: weights file not found")
+    sidecar = path.with_name(path.name + ".sha256")
+    if not sidecar.is_file():
+        raise ConfigError(f"tracking.detector: {path}: no {sidecar.name} beside it (hil train writes one; a "
+                          "weights file is used only with its checksum)")
+    try:
+        return LearnedDetector(path, precision=precision, name=str(path))
+    except ValueError as exc:
+        raise ConfigError(f"tracking.detector: {exc}") from None
+
+
 def make_detector(name: str, base_dir: Path | None = None, precision: str = "auto") -> Detector:
-    """The registered detector `name`, or the exported program at path `name` (relative to `base_dir`).
+    """The registered detector `name`, or the file at path `name` (relative to `base_dir`): a weights
+    file of `hil train` (`.pt`, its `.sha256` required) or an exported program (`.pt2`).
 
     `precision`: the learned networks' arithmetic (`auto`, `float32`, `bfloat16`); an exported
     program runs as it was exported, delay-and-sum has no network.
     """
     from hil.tracking.exported import EXPORTED_SUFFIX, ExportedDetector, is_exported
 
+    if is_weights_file(name):
+        path = Path(name).expanduser()
+        return _weights_file(path if path.is_absolute() or base_dir is None else base_dir / path, precision)
     if is_exported(name):
         path = Path(name).expanduser()
         try:
@@ -69,5 +109,6 @@ def make_detector(name: str, base_dir: Path | None = None, precision: str = "aut
     factory = DETECTORS.get(name)
     if factory is None:
         raise ConfigError(f"tracking.detector: unknown detector {name!r} (allowed: {', '.join(DETECTORS)}, "
-                          f"or a torch.export program, a {EXPORTED_SUFFIX} file)")
+                          f"a weights file of hil train, a {WEIGHTS_SUFFIX} file, or a torch.export program, a "
+                          f"{EXPORTED_SUFFIX} file)")
     return factory(precision)

@@ -50,24 +50,88 @@ def dataset_command(out: Path, frames: int, seed: int, variant: str, shard_frame
                   f"({frames / wall:.0f} frames/s)")
 
 
+def recorded_dataset_command(runs: list[Path], out: Path, shard_frames: int, console: Console,
+                             bad_input: BadInput) -> None:
+    """`hil dataset --from-recordings RUN ...`: every run checked and labelled before anything is written."""
+    from hil.report import resolve_recording
+    from hil.tracking.learned.recorded import write_recorded_dataset
+
+    if not runs:
+        raise bad_input("--from-recordings: name at least one run folder or recording")
+    if shard_frames < 1:
+        raise bad_input("--shard-frames must be positive")
+    if out.exists() and not out.is_dir():
+        raise bad_input(f"--out {out}: exists and is not a folder")
+    if (out / "manifest.json").exists():
+        raise bad_input(f"--out {out}: already holds a dataset (nothing is overwritten)")
+    paths = []
+    for run in runs:
+        try:
+            paths.append(resolve_recording(run))
+        except ValueError as exc:
+            raise bad_input(str(exc)) from None
+    t = time.perf_counter()
+    try:
+        with console.status("labelling the recordings") as status:
+            manifest = write_recorded_dataset(paths, out, shard_frames, progress=lambda text: status.update(text))
+    except ValueError as exc:
+        raise bad_input(str(exc)) from None
+    for entry in manifest["recordings"]:
+        console.print(f"{entry['recording']}: {entry['frames']} of {entry['frames_recorded']} frames labelled "
+                      f"(excluded {entry['excluded']}), label speed {entry['label_sound_speed_m_s']} m/s, "
+                      f"lag {entry['lag_ms']} ms")
+    console.print(f"{manifest['frames']} frames ({len(manifest['shards'])} shards) in {out} in "
+                  f"{time.perf_counter() - t:.1f} s")
+
+
 def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: int, lr: float,
                   max_frames: int | None, threads: int, checkpoint_every: int, console: Console,
                   bad_input: BadInput, head_frames: int = 0, init: Path | None = None, width: int = 128,
-                  head_hard_frames: int = 0) -> None:
+                  head_hard_frames: int = 0, extra_data: tuple[Path, ...] = (), sim_frames: int = 0,
+                  sim_seed: int = 2, recorded_fraction: float = 0.5, head_recorded_match_mm: float = 3.0) -> None:
+    import os
+
     from hil.tracking.learned.dataset import load_manifest
+    from hil.tracking.learned.recorded import RECORDED_VARIANT
     from hil.tracking.learned.train import TrainConfig, train
     from hil.tracking.learned.waveforms import fit_head
 
-    try:
-        load_manifest(data)
-    except ValueError as exc:
-        raise bad_input(f"--data: {exc}") from None
-    if epochs <= 0 or batch_size < 1 or lr <= 0 or width < 1:
-        raise bad_input("--epochs, --batch-size, --lr and --width must be positive")
-    if init is not None and not init.is_file():
-        raise bad_input(f"--init: {init}: weights file not found")
+    recorded: list[Path] = []
+    for folder in (data, *extra_data):
+        try:
+            manifest = load_manifest(folder)
+        except ValueError as exc:
+            raise bad_input(f"--data: {exc}") from None
+        if manifest.get("variant") == RECORDED_VARIANT:
+            recorded.append(folder)
+    if epochs <= 0 or batch_size < 1 or lr <= 0 or width < 1 or sim_frames < 0:
+        raise bad_input("--epochs, --batch-size, --lr and --width must be positive, --sim-frames not negative")
+    if not 0.0 < recorded_fraction <= 1.0:
+        raise bad_input(f"--recorded-fraction: {recorded_fraction} is not in (0, 1]")
+    if init is not None:
+        from hil.checksums import check_sidecar, sha256_file
+
+        if not init.is_file():
+            raise bad_input(f"--init: {init}: weights file not found")
+        if not init.with_name(init.name + ".sha256").is_file():
+            raise bad_input(f"--init: {init}: no {init.name}.sha256 beside it (a weights file is used only with "
+                            "its checksum)")
+        try:
+            check_sidecar(init, sha256_file(init))
+        except ValueError as exc:
+            raise bad_input(f"--init: {exc}") from None
+    if recorded and init is None:
+        raise bad_input(f"--data {recorded[0]}: recorded frames fine-tune a model: give --init MODEL (a shipped "
+                        "model's file or one hil train wrote)")
     tc = TrainConfig(data, out, seed, epochs, batch_size, lr, max_frames=max_frames, threads=threads,
-                     checkpoint_every=checkpoint_every, init_weights=init, width=width)
+                     checkpoint_every=checkpoint_every, init_weights=init, width=width, extra_data=extra_data,
+                     recorded_fraction=recorded_fraction, sim_frames=sim_frames, sim_seed=sim_seed)
+    if os.environ.get("RANK", "0") != "0":        # another torchrun process: rank 0 reports and writes
+        try:
+            train(tc)
+        except ValueError as exc:
+            raise bad_input(str(exc)) from None
+        return
     with _progress(console) as bar:
         task = bar.add_task("training", total=None, info="")
 
@@ -87,7 +151,21 @@ def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: i
         last = sum(result.losses[-20:]) / max(1, len(result.losses[-20:]))
         console.print(f"{result.steps} steps on {result.device} in {result.wall_s:.1f} s; loss {first:.3f} -> "
                       f"{last:.3f}; wrote {result.out} (sha256 {result.sha256})")
-        if head_frames > 0:
+        if head_frames > 0 and recorded:
+            from hil.tracking.learned.recorded_head import fit_head_with_recordings
+
+            try:
+                with console.status(f"fitting the waveform head on {head_frames} held-out frames and the "
+                                    "recorded frames"):
+                    head = fit_head_with_recordings(result.out, recorded, head_frames, hard_frames=head_hard_frames,
+                                                    recorded_match_mm=head_recorded_match_mm)
+            except ValueError as exc:
+                raise bad_input(f"the network is written, without a waveform head: {exc}") from None
+            console.print(f"waveform head on {head_frames} held-out frames (+ {head_hard_frames} of the hard "
+                          f"stratum) and {head['recorded_frames']} recorded frames (the tip found in "
+                          f"{head['recorded_frames_with_tip_found']}): {head['waveforms']} waveforms, log loss "
+                          f"{head['log_loss']}; sha256 now {head['sha256']}")
+        elif head_frames > 0:
             try:
                 with console.status(f"fitting the waveform head on {head_frames} held-out frames"):
                     head = fit_head(result.out, head_frames, hard_frames=head_hard_frames)

@@ -5,7 +5,18 @@ launch with `torchrun --nproc-per-node N -m hil.tracking.learned.train --data ..
 (or `torchrun ... $(which hil) train ...`): when WORLD_SIZE > 1 the process group is initialised
 from the environment (env://; NCCL on CUDA, Gloo on CPU), the model is wrapped in
 DistributedDataParallel, each rank takes its own slice of every epoch's shuffled order, and rank 0
-alone writes the weights.
+alone writes the weights. Each crop is drawn from the frame's place in the global batch (not from
+the rank), so N processes see the frames and crops one process with N times the batch sees.
+
+Fine-tuning (`init_weights`, with recorded datasets among `data` / `extra_data`, `hil dataset
+--from-recordings`): each global batch holds `recorded_fraction` recorded frames and the rest
+simulated ones (the simulated datasets given, or `sim_frames` Table I frames rendered from
+`sim_seed`), so that what the model knew is kept; an epoch is one pass over the recorded frames.
+On recorded frames only the tip is labelled, so their artifact heatmap takes no loss (nothing is
+known of the artifacts there) and their source heatmap is "not the source" outside the tip's target
+Gaussian. The weights file's `training` then also holds `parent` (the initial file's name, SHA-256
+and its own training summary), `datasets` (each dataset's manifest) and `settings` (every field
+of `TrainConfig`).
 
 The weights file is a `torch.save` dict read with `weights_only=True`:
 {"format": "hil-learned-v1", "variant", "config": ModelConfig.to_dict(), "state_dict",
@@ -55,6 +66,10 @@ class TrainConfig:
     crop_samples: int | None = 512    # train on time crops holding the labels (half the cost); None: whole
     init_weights: Path | None = None  # fine-tune: start from this weights file's network
     width: int = 128                  # `ModelConfig.head_width`, the temporal part: its cost goes as width^2
+    extra_data: tuple[Path, ...] = ()  # more datasets (`hil train --data` repeated): recorded or simulated
+    recorded_fraction: float = 0.5    # with recorded and simulated frames: the recorded share of each batch
+    sim_frames: int = 0               # also render this many Table I frames as simulated training frames
+    sim_seed: int = 2                 # ... from this seed (not a test seed)
 
 
 @dataclass
@@ -100,6 +115,56 @@ def _load_frames(data: Path, max_frames: int | None) -> tuple[list[Shard], str, 
     return shards, str(manifest.get("variant", "amplitude_aware")), total
 
 
+def _parent_summary(path: Path, payload: dict[str, Any]) -> dict[str, Any]:
+    """What a fine-tuned file records of the file it started from."""
+    parent = payload.get("training", {}) if isinstance(payload.get("training"), dict) else {}
+    keep = ("seed", "epochs", "steps", "frames", "data", "final_loss", "torch", "sha256")
+    return {"file": path.name, "sha256": sha256_of(path), "variant": payload.get("variant"),
+            "training": {k: parent[k] for k in keep if k in parent}}
+
+
+def _is_recorded(manifest: dict[str, object]) -> bool:
+    from hil.tracking.learned.recorded import RECORDED_VARIANT
+
+    return manifest.get("variant") == RECORDED_VARIANT
+
+
+def _load_pools(tc: TrainConfig) -> tuple[list[Shard], list[Shard], list[dict[str, object]], str]:
+    """(recorded shards, simulated shards, every dataset's manifest, the simulated variant)."""
+    recorded: list[Shard] = []
+    simulated: list[Shard] = []
+    manifests: list[dict[str, object]] = []
+    variant = ""
+    for folder in (tc.data, *tc.extra_data):
+        manifest = load_manifest(folder)
+        manifests.append({"folder": folder.name, **manifest})
+        if _is_recorded(manifest):
+            recorded.extend(iter_shards(folder))
+        else:
+            shards, variant, _ = _load_frames(folder, tc.max_frames)
+            simulated.extend(shards)
+    if tc.sim_frames > 0:
+        from hil.tracking.learned.dataset import render_shard
+        from sim_backends.acoustics import ProbeGeometry
+
+        variant = variant or "amplitude_aware"
+        simulated.append(render_shard(ProbeGeometry(), variant, tc.sim_seed, 0, tc.sim_frames))
+        manifests.append({"rendered": variant, "seed": tc.sim_seed, "frames": tc.sim_frames,
+                          "assumed_sound_speed_m_s": 1540.0})
+    return recorded, simulated, manifests, variant
+
+
+def _weighted_focal_loss(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """`model.focal_loss` with a weight per frame and class (B, 2): 0 where a class is not labelled."""
+    w = weight[:, :, None, None]
+    p = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
+    pos = target.eq(1.0).float()
+    neg = 1.0 - pos
+    pos_loss = -(torch.log(p) * (1 - p) ** 2 * pos * w).sum()
+    neg_loss = -(torch.log(1 - p) * p**2 * (1 - target) ** 4 * neg * w).sum()
+    return (pos_loss + neg_loss) / (pos * w).sum().clamp_min(1.0)
+
+
 _CROP_ALIGN = 32            # samples: the stride (4) times the temporal pyramid's 8
 
 
@@ -122,11 +187,17 @@ def _crop_start(anchors: np.ndarray, crop: int, n_samples: int, rng: np.random.G
 
 def _batch(shards: list[Shard], index: np.ndarray, offsets: np.ndarray, cfg: ModelConfig,
            crop: int | None = None, rng: np.random.Generator | None = None,
+           crop_seeds: list[list[int]] | None = None,
            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Inputs (B, 1, S, C) and targets for global frame indices `index` (optionally time-cropped)."""
+    """Inputs (B, 1, S, C) and targets for global frame indices `index` (optionally time-cropped).
+
+    `crop_seeds`: one seed per frame for its crop (instead of drawing from `rng`), so that a frame's
+    crop does not depend on which process takes it."""
     xs, lf, lc, lx, lz, lv, lo = [], [], [], [], [], [], []
     n_s = cfg.n_samples
     for b, g in enumerate(index):
+        if crop_seeds is not None:
+            rng = np.random.default_rng(crop_seeds[b])
         s = int(np.searchsorted(offsets, g, side="right") - 1)
         shard, f = shards[s], int(g - offsets[s])
         rows = shard.labels_of(f)
@@ -171,18 +242,41 @@ def train(tc: TrainConfig, progress: Callable[[int, int, float], None] | None = 
     np.random.seed(tc.seed % (1 << 32))
     torch.manual_seed(tc.seed)
 
-    shards, variant, n_frames = _load_frames(tc.data, tc.max_frames)
+    mixed = bool(tc.extra_data) or tc.sim_frames > 0
+    if mixed:
+        recorded, simulated, manifests, variant = _load_pools(tc)
+        shards = recorded + simulated
+        n_recorded = sum(s.n_frames for s in recorded)
+        n_frames = n_recorded + sum(s.n_frames for s in simulated)
+    else:
+        shards, variant, n_frames = _load_frames(tc.data, tc.max_frames)
+        manifests, n_recorded = [], 0
+        if _is_recorded(load_manifest(tc.data)):
+            n_recorded, variant = n_frames, ""
     if n_frames < tc.batch_size:
         raise ValueError(f"{tc.data}: {n_frames} frames, fewer than one batch of {tc.batch_size}")
     first = shards[0]
-    cfg = ModelConfig(n_channels=first.channel_data.shape[2], n_samples=first.channel_data.shape[1],
-                      fs_hz=first.fs_hz, pitch_m=first.element_pitch_m, variant=variant, head_width=tc.width)
+    parent: dict[str, Any] | None = None
+    if tc.init_weights is not None:
+        start = torch.load(tc.init_weights, map_location="cpu", weights_only=True)
+        parent = _parent_summary(tc.init_weights, start)
+        cfg = ModelConfig.from_dict(start["config"])
+        frame = (cfg.n_channels, cfg.n_samples, cfg.fs_hz, cfg.pitch_m)
+        for s in shards:
+            have = (s.channel_data.shape[2], s.channel_data.shape[1], s.fs_hz, s.element_pitch_m)
+            if have != frame:
+                raise ValueError(f"{tc.init_weights}: the network takes frames of (channels, samples, fs_hz, "
+                                 f"pitch_m) {frame}; the data have {have}")
+        if not mixed and variant != cfg.variant and n_recorded == 0:
+            raise ValueError(f"{tc.init_weights}: its model config differs from the one {tc.data} needs "
+                             f"(variant {cfg.variant!r}, the data's {variant!r})")
+    else:
+        variant = variant or "amplitude_aware"
+        cfg = ModelConfig(n_channels=first.channel_data.shape[2], n_samples=first.channel_data.shape[1],
+                          fs_hz=first.fs_hz, pitch_m=first.element_pitch_m, variant=variant, head_width=tc.width)
     offsets = np.cumsum([0] + [s.n_frames for s in shards])
     net = PANet(cfg)
     if tc.init_weights is not None:
-        start = torch.load(tc.init_weights, map_location="cpu", weights_only=True)
-        if ModelConfig.from_dict(start["config"]) != cfg:
-            raise ValueError(f"{tc.init_weights}: its model config differs from the one {tc.data} needs")
         net.load_state_dict(start["state_dict"])
     model: nn.Module = net.to(device)
     if device.type == "cpu":
@@ -191,26 +285,56 @@ def train(tc: TrainConfig, progress: Callable[[int, int, float], None] | None = 
     if distributed:
         model = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     per_rank = tc.batch_size
-    steps_per_epoch = n_frames // (per_rank * world)
+    global_batch = per_rank * world
+    n_simulated = n_frames - n_recorded
+    if n_recorded and n_simulated:
+        if not 0.0 < tc.recorded_fraction <= 1.0:
+            raise ValueError(f"recorded_fraction: {tc.recorded_fraction} is not in (0, 1]")
+        rec_per_batch = min(global_batch, max(1, round(tc.recorded_fraction * global_batch)))
+        if tc.recorded_fraction < 1.0 and rec_per_batch == global_batch:
+            rec_per_batch = global_batch - 1
+    else:
+        rec_per_batch = global_batch if n_recorded else 0
+    if rec_per_batch and n_recorded < rec_per_batch:
+        raise ValueError(f"{n_recorded} recorded frames, fewer than the {rec_per_batch} of one batch")
+    if rec_per_batch < global_batch and n_simulated < global_batch - rec_per_batch:
+        raise ValueError(f"{n_simulated} simulated frames, fewer than the {global_batch - rec_per_batch} of one batch")
+    steps_per_epoch = n_recorded // rec_per_batch if rec_per_batch else n_frames // global_batch
     steps = max(1, math.ceil(tc.epochs * steps_per_epoch))
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tc.lr, total_steps=steps, pct_start=0.1)
     rng = np.random.default_rng(tc.seed)
-    crop_rng = np.random.default_rng([tc.seed, rank, 7])
     result = TrainResult(tc.out, "", steps, device=str(device))
     t_start = time.perf_counter()
-    order = rng.permutation(n_frames)
-    cursor = 0
+    # two pools (recorded frames first in `shards`, then simulated), each cycled in its own shuffled order
+    pools = [(0, n_recorded, rec_per_batch), (n_recorded, n_simulated, global_batch - rec_per_batch)]
+    orders = [rng.permutation(n) if n else np.zeros(0, dtype=np.int64) for _, n, _ in pools]
+    cursors = [0, 0]
     model.train()
     for step in range(steps):
-        if cursor + per_rank * world > n_frames:
-            order, cursor = rng.permutation(n_frames), 0
-        chunk = order[cursor : cursor + per_rank * world]
-        cursor += per_rank * world
-        x, heat, offs, mask = _batch(shards, chunk[rank::world], offsets, cfg, tc.crop_samples, crop_rng)
+        parts = []
+        for k, (base, n, take) in enumerate(pools):
+            if take == 0:
+                continue
+            if cursors[k] + take > n:
+                orders[k], cursors[k] = rng.permutation(n), 0
+            parts.append(base + orders[k][cursors[k] : cursors[k] + take])
+            cursors[k] += take
+        chunk = np.concatenate(parts)
+        if len(parts) > 1:
+            chunk = chunk[rng.permutation(chunk.size)]       # each rank's slice holds both kinds
+        mine = np.arange(chunk.size)[rank::world]
+        seeds = [[tc.seed, step, int(p), 7] for p in mine]
+        x, heat, offs, mask = _batch(shards, chunk[mine], offsets, cfg, tc.crop_samples, crop_seeds=seeds)
         x, heat, offs, mask = x.to(device), heat.to(device), offs.to(device), mask.to(device)
         out = model(x)
-        hm, off = loss_terms(out, heat, offs, mask)
+        if n_recorded:
+            is_rec = torch.from_numpy(chunk[mine] < n_recorded).to(device)
+            weight = torch.stack([torch.ones_like(is_rec, dtype=torch.float32), (~is_rec).float()], dim=1)
+            hm = _weighted_focal_loss(out[:, :2], heat, weight)
+            _, off = loss_terms(out, heat, offs, mask)
+        else:
+            hm, off = loss_terms(out, heat, offs, mask)
         loss = hm + tc.offset_weight * off
         opt.zero_grad(set_to_none=True)
         loss.backward()  # type: ignore[no-untyped-call]
@@ -229,11 +353,18 @@ def train(tc: TrainConfig, progress: Callable[[int, int, float], None] | None = 
     result.wall_s = time.perf_counter() - t_start
     if rank == 0:
         tail = result.losses[-max(1, steps // 20):]
-        training = {"seed": tc.seed, "epochs": tc.epochs, "steps": steps, "batch_size": tc.batch_size,
+        training: dict[str, Any] = {"seed": tc.seed, "epochs": tc.epochs, "steps": steps, "batch_size": tc.batch_size,
                     "world_size": world, "lr": tc.lr, "crop_samples": tc.crop_samples, "frames": n_frames,
                     "data": str(tc.data),
                     "final_loss": float(np.mean(tail)), "wall_s": round(result.wall_s, 1), "device": str(device),
                     "torch": str(torch.__version__)}
+        if parent is not None or mixed or n_recorded:
+            settings = {k: (str(v) if isinstance(v, Path) else [str(p) for p in v] if isinstance(v, tuple) else v)
+                        for k, v in vars(tc).items()}
+            training.update(parent=parent, datasets=manifests or [{"folder": tc.data.name,
+                                                                   **load_manifest(tc.data)}],
+                            settings=settings, recorded_frames=n_recorded, simulated_frames=n_simulated,
+                            recorded_per_batch=rec_per_batch)
         core.eval()
         result.sha256 = write_weights(tc.out, core, cfg, training)
     if distributed:

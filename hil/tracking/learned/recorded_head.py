@@ -1,0 +1,184 @@
+"""The waveform head refitted for a recorded world: Table I frames and the rig's own labelled frames.
+
+Why: the head (`waveforms.WaveformHead`) turns what the network and the beamformer measured of a
+waveform into P(source), P(artifact), P(nothing); on a bench it was not fitted for (another tip,
+a holder, a wall, a noise floor) the tip's features fall where the Table I head gives it a low
+P(source), and the validity rule rejects the frame. Refitting it on the bench's own frames,
+labelled as `recorded.py` labels them, moves it there; the Table I frames beside them keep what it
+knew.
+
+The recorded frames label only the tip. A waveform within `recorded_match_mm` of the tip's label
+(placed at the header's speed, as the waveforms are) is a source; any other waveform of such a
+frame is "not the source" (a partial label: the loss is -log(P(artifact) + P(nothing))), because
+nothing says whether it is a reflection or a weak absorber such as the holder. Simulated frames
+are labelled as `waveforms.fit_head` labels them (their hard stratum weighted to its share).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import nn
+
+from drivers.interfaces import ChannelFrame
+from hil.tracking.learned.dataset import Shard, iter_shards, load_manifest
+from hil.tracking.learned.waveforms import CLASSES, FEATURES, hard_pair, locate_waveforms, waveform_features
+
+__all__ = ["NOT_SOURCE", "fit_head_with_recordings"]
+
+NOT_SOURCE = 3          # a partial target: artifact or nothing, unknown which
+
+
+def _element_lateral_m(frame: ChannelFrame) -> npt.NDArray[np.float64]:
+    n = frame.n_channels
+    xe: npt.NDArray[np.float64] = (np.arange(n, dtype=np.float64) - (n - 1) / 2) * frame.element_pitch_m
+    return xe
+
+
+def _frame(shard: Shard, f: int) -> ChannelFrame:
+    return ChannelFrame(shard.channel_data[f], shard.fs_hz, shard.header_speed_m_s(f), shard.element_pitch_m,
+                        float(shard.t0_s[f]), f, f, 0)
+
+
+def _labels_at_header_speed(shard: Shard, f: int, frame: ChannelFrame) -> list[tuple[int, float, float]]:
+    """(class, lateral, axial) of frame f's labels, moved to where the header's speed places them."""
+    from hil.tracking.sound_speed import place_at_speed
+
+    xe = _element_lateral_m(frame)
+    medium = float(shard.sound_speed_m_s[f])
+    return [(int(shard.label_class[r]),
+             *place_at_speed(float(shard.label_lateral_m[r]), float(shard.label_axial_m[r]), medium,
+                             frame.sound_speed_m_s, xe)) for r in shard.labels_of(f)]
+
+
+def _near(w: Any, labels: list[tuple[int, float, float]], cls: int, within_m: float) -> bool:
+    return any(c == cls and math.hypot(w.apex.lateral_m - x, w.apex.axial_m - z) <= within_m for c, x, z in labels)
+
+
+class _Mlp(nn.Module):
+    """One member of the head: the layout `WaveformHead` reads (net.0 and net.2)."""
+
+    def __init__(self, n_in: int, hidden: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(n_in, hidden), nn.Tanh(), nn.Linear(hidden, len(CLASSES)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out: torch.Tensor = self.net(x)
+        return out
+
+
+def _loss(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy on full labels; -log(P(artifact) + P(nothing)) on `NOT_SOURCE` ones; weighted mean."""
+    log_p = torch.log_softmax(logits, dim=1)
+    full = target < len(CLASSES)
+    nll = torch.empty_like(weight)
+    nll[full] = -log_p[full].gather(1, target[full, None])[:, 0]
+    nll[~full] = -torch.logsumexp(log_p[~full][:, 1:], dim=1)
+    return (nll * weight).sum() / weight.sum()
+
+
+def fit_head_with_recordings(weights: Path, recorded: list[Path], n_frames: int = 8000, hard_frames: int = 0,
+                             seed: int = 777, match_mm: float = 2.0, recorded_match_mm: float = 3.0,
+                             hidden: int = 16, steps: int = 1500, n_members: int = 5,
+                             recorded_weight: float = 1.0) -> dict[str, Any]:
+    """Fit the head on `n_frames` (+ `hard_frames`) Table I frames and every frame of the `recorded`
+    datasets; store it in `weights` and rewrite its `.sha256`. `recorded_weight`: each recorded
+    waveform's weight against a simulated one's."""
+    from hil.checksums import sha256_file
+    from hil.tracking.learned.dataset import render_shard, scene_labels
+    from hil.tracking.learned.detector import LearnedDetector
+    from sim_backends.acoustics import ProbeGeometry, Scene
+
+    for folder in recorded:
+        load_manifest(folder)            # a missing or wrong dataset fails before minutes of work
+
+    def in_stratum(scene: Scene) -> bool:
+        return hard_pair([(cls, x, z, amp) for cls, x, z, amp, _ in scene_labels(scene)])
+
+    det = LearnedDetector(weights, use_head=False, precision="float32")
+    simulated = [render_shard(ProbeGeometry(), det.config.variant, seed, 0, n_frames)] if n_frames > 0 else []
+    if hard_frames > 0:
+        simulated.append(render_shard(ProbeGeometry(), det.config.variant, seed, 1, hard_frames, keep=in_stratum))
+    xs: list[npt.NDArray[np.float32]] = []
+    ys: list[int] = []
+    kinds: list[str] = []                 # per waveform: "natural", "hard" (stratum) or "recorded"
+    natural_in_stratum = 0
+    for k, shard in enumerate(simulated):
+        for f in range(shard.n_frames):
+            frame = _frame(shard, f)
+            out, peaks = det.network(frame)
+            waves = locate_waveforms(frame, peaks, out, det.config)
+            labels = _labels_at_header_speed(shard, f, frame)
+            rows = shard.labels_of(f)
+            hard = hard_pair([(c, x, z, float(shard.label_amplitude[r]))
+                              for (c, x, z), r in zip(labels, rows, strict=True)])
+            natural_in_stratum += int(hard and k == 0)
+            xs.append(waveform_features(frame, waves))
+            ys.extend(0 if _near(w, labels, 0, match_mm * 1e-3) else 1 if _near(w, labels, 1, match_mm * 1e-3)
+                      else 2 for w in waves)
+            kinds.extend(["hard" if hard else "natural"] * len(waves))
+    n_recorded = 0
+    recorded_found = 0
+    for folder in recorded:
+        for shard in iter_shards(folder):
+            for f in range(shard.n_frames):
+                frame = _frame(shard, f)
+                out, peaks = det.network(frame)
+                waves = locate_waveforms(frame, peaks, out, det.config)
+                labels = _labels_at_header_speed(shard, f, frame)
+                targets = [0 if _near(w, labels, 0, recorded_match_mm * 1e-3) else NOT_SOURCE for w in waves]
+                recorded_found += int(0 in targets)
+                n_recorded += 1
+                xs.append(waveform_features(frame, waves))
+                ys.extend(targets)
+                kinds.extend(["recorded"] * len(waves))
+    stratum_weight = natural_in_stratum / (natural_in_stratum + hard_frames) if hard_frames > 0 else 1.0
+    weight_of = {"natural": 1.0, "hard": stratum_weight, "recorded": recorded_weight}
+    ws = [weight_of[kind] for kind in kinds]
+    x = np.concatenate(xs) if xs else np.zeros((0, len(FEATURES)), dtype=np.float32)
+    y = np.asarray(ys, dtype=np.int64)
+    if y.size < 20 or int((y == 0).sum()) < 10:
+        raise ValueError(f"{weights}: the network found {y.size} waveforms ({int((y == 0).sum())} sources), too few "
+                         "to fit the waveform head")
+    mean, std = x.mean(axis=0), np.maximum(x.std(axis=0), 1e-6)
+    xt, yt = torch.from_numpy((x - mean) / std), torch.from_numpy(y)
+    wt = torch.tensor(ws, dtype=torch.float32)
+    rng = np.random.default_rng(seed)
+    members, losses = [], []
+    for k in range(n_members):
+        torch.manual_seed(seed + k)
+        sample = torch.from_numpy(rng.integers(0, y.size, y.size))      # bootstrap
+        mlp = _Mlp(x.shape[1], hidden)
+        opt = torch.optim.Adam(mlp.parameters(), lr=1e-2, weight_decay=1e-4)
+        for _ in range(steps):
+            opt.zero_grad()
+            loss = _loss(mlp(xt[sample]), yt[sample], wt[sample])
+            loss.backward()  # type: ignore[no-untyped-call]
+            opt.step()
+        with torch.no_grad():
+            losses.append(float(_loss(mlp(xt), yt, wt)))
+        members.append({name: v.detach().tolist() for name, v in mlp.state_dict().items()})
+    counts = np.bincount(y, minlength=4).tolist()
+    state = {"features": list(FEATURES), "classes": list(CLASSES), "hidden": hidden,
+             "mean": mean.tolist(), "std": std.tolist(), "members": members,
+             "frames": n_frames, "hard_frames": hard_frames, "hard_in_frames": natural_in_stratum,
+             "seed": seed, "match_mm": match_mm, "waveforms": int(y.size),
+             "class_counts": counts[:3], "log_loss": round(float(np.mean(losses)), 4),
+             "recorded_datasets": [p.name for p in recorded],
+             "recorded_frames": n_recorded, "recorded_frames_with_tip_found": recorded_found,
+             "recorded_not_source_waveforms": counts[3], "recorded_match_mm": recorded_match_mm,
+             "recorded_weight": recorded_weight}
+    payload = torch.load(weights, map_location="cpu", weights_only=True)
+    payload.pop("score_calibration", None)
+    payload["waveform_head"] = state
+    torch.save(payload, weights)
+    digest = sha256_file(weights)
+    weights.with_name(weights.name + ".sha256").write_text(f"{digest}  {weights.name}\n")
+    keys = ("frames", "hard_frames", "waveforms", "class_counts", "log_loss", "recorded_frames",
+            "recorded_frames_with_tip_found", "recorded_not_source_waveforms")
+    return {k: state[k] for k in keys} | {"sha256": digest}
