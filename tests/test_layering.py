@@ -25,7 +25,7 @@ PACKAGES = ("drivers", "sim_backends", "calibration", "hil")
 # hil/tracking modules that train or evaluate detectors on simulated data: they may use the simulator
 TRACKING_OFFLINE = frozenset({
     "hil.tracking.learned.dataset", "hil.tracking.learned.train", "hil.tracking.learned.evaluate",
-    "hil.tracking.learned.commands",
+    "hil.tracking.learned.commands", "hil.tracking.learned.recorded_head",
 })
 
 

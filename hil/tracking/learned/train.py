@@ -14,9 +14,12 @@ simulated ones (the simulated datasets given, or `sim_frames` Table I frames ren
 `sim_seed`), so that what the model knew is kept; an epoch is one pass over the recorded frames.
 On recorded frames only the tip is labelled, so their artifact heatmap takes no loss (nothing is
 known of the artifacts there) and their source heatmap is "not the source" outside the tip's target
-Gaussian. The weights file's `training` then also holds `parent` (the initial file's name, SHA-256
-and its own training summary), `datasets` (each dataset's manifest) and `settings` (every field
-of `TrainConfig`).
+Gaussian. A fine-tune keeps the parent's batch-norm statistics (`_keep_batch_norm_statistics`)
+and normalises its loss by the whole batch's counts across processes (`_fine_tune_loss`), so
+N processes of batch B step as one process of batch N x B does, up to the order of float sums.
+The weights file's `training` then also holds `parent` (the initial file's name, SHA-256 and its
+own training summary), `datasets` (each dataset's manifest) and `settings` (every field of
+`TrainConfig`).
 
 The weights file is a `torch.save` dict read with `weights_only=True`:
 {"format": "hil-learned-v1", "variant", "config": ModelConfig.to_dict(), "state_dict",
@@ -154,15 +157,49 @@ def _load_pools(tc: TrainConfig) -> tuple[list[Shard], list[Shard], list[dict[st
     return recorded, simulated, manifests, variant
 
 
-def _weighted_focal_loss(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """`model.focal_loss` with a weight per frame and class (B, 2): 0 where a class is not labelled."""
+def _weighted_focal_loss(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor,
+                         positives: torch.Tensor | None = None) -> torch.Tensor:
+    """`model.focal_loss` with a weight per frame and class (B, 2): 0 where a class is not labelled.
+
+    `positives`: the count to normalise by (default: this batch's weighted positives, at least 1)."""
     w = weight[:, :, None, None]
     p = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
     pos = target.eq(1.0).float()
     neg = 1.0 - pos
     pos_loss = -(torch.log(p) * (1 - p) ** 2 * pos * w).sum()
     neg_loss = -(torch.log(1 - p) * p**2 * (1 - target) ** 4 * neg * w).sum()
-    return (pos_loss + neg_loss) / (pos * w).sum().clamp_min(1.0)
+    if positives is None:
+        positives = (pos * w).sum().clamp_min(1.0)
+    return (pos_loss + neg_loss) / positives
+
+
+def _fine_tune_loss(out: torch.Tensor, heat: torch.Tensor, offs: torch.Tensor, mask: torch.Tensor,
+                    weight: torch.Tensor, world: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(heatmap, offset) losses normalised by the global batch's counts over the processes.
+
+    Why: DistributedDataParallel averages the processes' gradients, so each must divide by the
+    whole batch's positives / world, not its own, for N processes to step as one process does."""
+    counts = torch.stack([(heat.eq(1.0).float() * weight[:, :, None, None]).sum(), mask.sum().float()]).detach()
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.all_reduce(counts)
+    positives, cells = counts.clamp_min(1.0) / world
+    hm = _weighted_focal_loss(out[:, :2], heat, weight, positives)
+    m = mask[:, None].expand(-1, 2, -1, -1)
+    off = (out[:, 2:] - offs).abs()[m].sum() / cells
+    return hm, off
+
+
+def _keep_batch_norm_statistics(model: nn.Module) -> None:
+    """Batch norm layers in eval mode: the parent's running statistics, affine parameters still trained.
+
+    Why, when fine-tuning: the later layers were fitted to the parent's statistics, and a small
+    batch mixing two worlds would shift them; and with each process's own batch statistics N
+    processes would train another model than one process with N times the batch."""
+    for m in model.modules():
+        if isinstance(m, nn.modules.batchnorm._BatchNorm):
+            m.eval()
 
 
 _CROP_ALIGN = 32            # samples: the stride (4) times the temporal pyramid's 8
@@ -311,6 +348,8 @@ def train(tc: TrainConfig, progress: Callable[[int, int, float], None] | None = 
     orders = [rng.permutation(n) if n else np.zeros(0, dtype=np.int64) for _, n, _ in pools]
     cursors = [0, 0]
     model.train()
+    if tc.init_weights is not None:
+        _keep_batch_norm_statistics(core)
     for step in range(steps):
         parts = []
         for k, (base, n, take) in enumerate(pools):
@@ -328,11 +367,10 @@ def train(tc: TrainConfig, progress: Callable[[int, int, float], None] | None = 
         x, heat, offs, mask = _batch(shards, chunk[mine], offsets, cfg, tc.crop_samples, crop_seeds=seeds)
         x, heat, offs, mask = x.to(device), heat.to(device), offs.to(device), mask.to(device)
         out = model(x)
-        if n_recorded:
+        if n_recorded or tc.init_weights is not None:
             is_rec = torch.from_numpy(chunk[mine] < n_recorded).to(device)
             weight = torch.stack([torch.ones_like(is_rec, dtype=torch.float32), (~is_rec).float()], dim=1)
-            hm = _weighted_focal_loss(out[:, :2], heat, weight)
-            _, off = loss_terms(out, heat, offs, mask)
+            hm, off = _fine_tune_loss(out, heat, offs, mask, weight, world)
         else:
             hm, off = loss_terms(out, heat, offs, mask)
         loss = hm + tc.offset_weight * off
@@ -350,6 +388,8 @@ def train(tc: TrainConfig, progress: Callable[[int, int, float], None] | None = 
             write_weights(tc.out.with_name(tc.out.stem + ".partial.pt"), core, cfg,
                           {"seed": tc.seed, "steps_done": step + 1, "steps": steps})
             core.train()
+            if tc.init_weights is not None:
+                _keep_batch_norm_statistics(core)
     result.wall_s = time.perf_counter() - t_start
     if rank == 0:
         tail = result.losses[-max(1, steps // 20):]
