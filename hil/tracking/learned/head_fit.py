@@ -8,6 +8,7 @@ The head is stored in the weights file (`waveform_head`), so the checksum covers
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +44,39 @@ class _Mlp(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         out: torch.Tensor = self.net(x)
         return out
+
+
+Loss = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def weighted_loss(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    return (nn.functional.cross_entropy(logits, target, reduction="none") * weight).sum() / weight.sum()
+
+
+def bagged_members(xt: torch.Tensor, yt: torch.Tensor, wt: torch.Tensor, loss_of: Loss, n_members: int,
+                   hidden: int, steps: int, seed: int) -> tuple[list[dict[str, Any]], list[float]]:
+    """The head's members: MLPs fitted by Adam on bootstrap samples of the (normalised) features.
+
+    Returns each member's state (as lists, the layout `WaveformHead` reads) and its loss on all rows.
+    """
+    rng = np.random.default_rng(seed)
+    members: list[dict[str, Any]] = []
+    losses: list[float] = []
+    n = int(yt.shape[0])
+    for k in range(n_members):
+        torch.manual_seed(seed + k)
+        sample = torch.from_numpy(rng.integers(0, n, n))      # bootstrap
+        mlp = _Mlp(int(xt.shape[1]), hidden)
+        opt = torch.optim.Adam(mlp.parameters(), lr=1e-2, weight_decay=1e-4)
+        for _ in range(steps):
+            opt.zero_grad()
+            loss = loss_of(mlp(xt[sample]), yt[sample], wt[sample])
+            loss.backward()  # type: ignore[no-untyped-call]
+            opt.step()
+        with torch.no_grad():
+            losses.append(float(loss_of(mlp(xt), yt, wt)))
+        members.append({name: v.detach().tolist() for name, v in mlp.state_dict().items()})
+    return members, losses
 
 
 def _targets(frame_labels: list[tuple[int, float, float]], waveforms: list[Waveform], match_m: float) -> list[int]:
@@ -131,25 +165,7 @@ def fit_head(weights: Path, n_frames: int = 8000, seed: int = 777, match_mm: flo
                          f"{n_frames} held-out frames, too few to fit the waveform head: train it longer")
     mean, std = x.mean(axis=0), np.maximum(x.std(axis=0), 1e-6)
     xt, yt, wt = torch.from_numpy((x - mean) / std), torch.from_numpy(y), torch.from_numpy(w)
-    rng = np.random.default_rng(seed)
-    members, losses = [], []
-
-    def weighted_loss(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-        return (nn.functional.cross_entropy(logits, target, reduction="none") * weight).sum() / weight.sum()
-
-    for k in range(n_members):
-        torch.manual_seed(seed + k)
-        sample = torch.from_numpy(rng.integers(0, y.size, y.size))      # bootstrap
-        mlp = _Mlp(x.shape[1], hidden)
-        opt = torch.optim.Adam(mlp.parameters(), lr=1e-2, weight_decay=1e-4)
-        for _ in range(steps):
-            opt.zero_grad()
-            loss = weighted_loss(mlp(xt[sample]), yt[sample], wt[sample])
-            loss.backward()  # type: ignore[no-untyped-call]
-            opt.step()
-        with torch.no_grad():
-            losses.append(float(weighted_loss(mlp(xt), yt, wt)))
-        members.append({name: v.detach().tolist() for name, v in mlp.state_dict().items()})
+    members, losses = bagged_members(xt, yt, wt, weighted_loss, n_members, hidden, steps, seed)
     state = {"features": list(FEATURES), "classes": list(CLASSES), "hidden": hidden,
              "mean": mean.tolist(), "std": std.tolist(), "members": members,
              "frames": n_frames, "hard_frames": hard_frames, "hard_in_frames": natural_in_stratum,

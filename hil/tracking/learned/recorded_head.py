@@ -23,23 +23,17 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import torch
-from torch import nn
 
+from drivers import probe
 from drivers.interfaces import ChannelFrame
 from hil.tracking.learned.dataset import Shard, iter_shards, load_manifest
 from hil.tracking.learned.detector_config import CONFIG_KEY, DETECTOR_CONFIG
-from hil.tracking.learned.head_fit import hard_pair
+from hil.tracking.learned.head_fit import bagged_members, hard_pair
 from hil.tracking.learned.waveforms import CLASSES, FEATURES, locate_waveforms, waveform_features
 
 __all__ = ["NOT_SOURCE", "fit_head_with_recordings"]
 
 NOT_SOURCE = 3          # a partial target: artifact or nothing, unknown which
-
-
-def _element_lateral_m(frame: ChannelFrame) -> npt.NDArray[np.float64]:
-    n = frame.n_channels
-    xe: npt.NDArray[np.float64] = (np.arange(n, dtype=np.float64) - (n - 1) / 2) * frame.element_pitch_m
-    return xe
 
 
 def _frame(shard: Shard, f: int) -> ChannelFrame:
@@ -51,7 +45,7 @@ def _labels_at_header_speed(shard: Shard, f: int, frame: ChannelFrame) -> list[t
     """(class, lateral, axial) of frame f's labels, moved to where the header's speed places them."""
     from hil.tracking.sound_speed import place_at_speed
 
-    xe = _element_lateral_m(frame)
+    xe = probe.element_lateral_m(frame.n_channels, frame.element_pitch_m)
     medium = float(shard.sound_speed_m_s[f])
     return [(int(shard.label_class[r]),
              *place_at_speed(float(shard.label_lateral_m[r]), float(shard.label_axial_m[r]), medium,
@@ -60,18 +54,6 @@ def _labels_at_header_speed(shard: Shard, f: int, frame: ChannelFrame) -> list[t
 
 def _near(w: Any, labels: list[tuple[int, float, float]], cls: int, within_m: float) -> bool:
     return any(c == cls and math.hypot(w.apex.lateral_m - x, w.apex.axial_m - z) <= within_m for c, x, z in labels)
-
-
-class _Mlp(nn.Module):
-    """One member of the head: the layout `WaveformHead` reads (net.0 and net.2)."""
-
-    def __init__(self, n_in: int, hidden: int) -> None:
-        super().__init__()
-        self.net = nn.Sequential(nn.Linear(n_in, hidden), nn.Tanh(), nn.Linear(hidden, len(CLASSES)))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out: torch.Tensor = self.net(x)
-        return out
 
 
 def _loss(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
@@ -150,21 +132,7 @@ def fit_head_with_recordings(weights: Path, recorded: list[Path], n_frames: int 
     mean, std = x.mean(axis=0), np.maximum(x.std(axis=0), 1e-6)
     xt, yt = torch.from_numpy((x - mean) / std), torch.from_numpy(y)
     wt = torch.tensor(ws, dtype=torch.float32)
-    rng = np.random.default_rng(seed)
-    members, losses = [], []
-    for k in range(n_members):
-        torch.manual_seed(seed + k)
-        sample = torch.from_numpy(rng.integers(0, y.size, y.size))      # bootstrap
-        mlp = _Mlp(x.shape[1], hidden)
-        opt = torch.optim.Adam(mlp.parameters(), lr=1e-2, weight_decay=1e-4)
-        for _ in range(steps):
-            opt.zero_grad()
-            loss = _loss(mlp(xt[sample]), yt[sample], wt[sample])
-            loss.backward()  # type: ignore[no-untyped-call]
-            opt.step()
-        with torch.no_grad():
-            losses.append(float(_loss(mlp(xt), yt, wt)))
-        members.append({name: v.detach().tolist() for name, v in mlp.state_dict().items()})
+    members, losses = bagged_members(xt, yt, wt, _loss, n_members, hidden, steps, seed)
     counts = np.bincount(y, minlength=4).tolist()
     state = {"features": list(FEATURES), "classes": list(CLASSES), "hidden": hidden,
              "mean": mean.tolist(), "std": std.tolist(), "members": members,
