@@ -26,6 +26,7 @@ from hil.acquisition import FrameRecord
 from hil.config import load_protocol, load_rig
 from hil.session import RunRequest, execute_run, prepare_run
 from hil.tracking.das import DelayAndSumDetector
+from hil.tracking.learned.dataset import DEFAULT_ASSUMED_SOUND_SPEED_M_S
 from hil.tracking.registry import make_detector
 from sim_backends.acoustics import ProbeGeometry, Sphere, bench_render, random_scene, render_frame, render_frames
 
@@ -186,8 +187,9 @@ def bench_inference(detector_names: tuple[str, ...] = ("amplitude_aware", "das")
     rng = np.random.default_rng(seed)
     scenes = [random_scene(rng) for _ in range(n_frames)]
     data = render_frames(geometry, scenes, rng)
-    frames = [ChannelFrame(data[i], geometry.fs_hz, s.sound_speed_m_s, geometry.pitch_m, 0.0, i, i, 0)
-              for i, s in enumerate(scenes)]
+    # the header says what a Vantage sequence assumes; the medium (Table I's 1440-1640 m/s) is the scene's
+    frames = [ChannelFrame(data[i], geometry.fs_hz, DEFAULT_ASSUMED_SOUND_SPEED_M_S, geometry.pitch_m, 0.0, i, i, 0)
+              for i in range(len(scenes))]
     figures: dict[str, dict[str, Any]] = {}
     for name in detector_names:
         det = make_detector(name, precision=precision)
@@ -261,7 +263,7 @@ def run_benchmarks(n_frames: int, protocol_path: Path, realtime: bool = False, s
         spread = ""
         if len(row["pass_median_ms"]) > 1:
             spread = f" (passes {min(row['pass_median_ms']):.2f}-{max(row['pass_median_ms']):.2f})"
-        table.add_row(f"{name}, Table I frames (sound speed varies)",
+        table.add_row(f"{name}, Table I frames (media 1440-1640 m/s, header 1540)",
                       f"{row['median_ms']:.2f} ms/frame median over {row['frames']} frames{spread}, "
                       f"{row['p95_ms']:.2f} p95{extra}")
     fast = figures.get("protocol_fast")

@@ -24,6 +24,7 @@ from rich.table import Table
 
 from drivers.interfaces import ChannelFrame
 from hil.config import ConfigError, SelectionSpec
+from hil.tracking.detection import Detector
 from hil.tracking.learned.dataset import CLASS_ARTIFACT, CLASS_SOURCE, Shard, iter_shards, load_manifest, render_shard
 from hil.tracking.registry import make_detector
 from hil.tracking.selection import select_tip
@@ -50,6 +51,17 @@ def _speed_stats(err_m_s: list[float]) -> dict[str, float]:
             "p95_abs": round(float(np.percentile(np.abs(a), 95)), 2)}
 
 
+def _detectors(names: list[str], precision: str) -> list[Detector]:
+    """The named detectors, built before any frame is rendered: a bad name costs nothing."""
+    detectors = []
+    for name in names:
+        try:
+            detectors.append(make_detector(name, precision=precision))
+        except ConfigError as exc:
+            raise ValueError(f"--detectors: {exc}") from None
+    return detectors
+
+
 def _test_shards(data: Path | None, n_frames: int, seed: int, assumed_sound_speed_m_s: float) -> list[Shard]:
     if data is not None:
         load_manifest(data)
@@ -63,12 +75,7 @@ def evaluate(names: list[str], data: Path | None = None, n_frames: int = 1000, s
              precision: str = "auto", assumed_sound_speed_m_s: float = 1540.0) -> dict[str, Any]:
     if not names:
         raise ValueError("--detectors: no detector named")
-    detectors = []
-    for name in names:
-        try:
-            detectors.append(make_detector(name, precision=precision))
-        except ConfigError as exc:
-            raise ValueError(f"--detectors: {exc}") from None
+    detectors = _detectors(names, precision)
     shards = _test_shards(data, n_frames, seed, assumed_sound_speed_m_s)
     spec = SelectionSpec()
     figures: dict[str, Any] = {"test_set": str(data) if data else (f"rendered amplitude_aware, seed {seed}, header "
@@ -207,12 +214,7 @@ def evaluate_rig(names: list[str], rig: Any, n_frames: int = 500, seed: int = 12
 
     if rig.sim is None:
         raise ValueError("--rig: not a simulated rig (no sim section)")
-    detectors = []
-    for name in names:
-        try:
-            detectors.append(make_detector(name, precision=precision))
-        except ConfigError as exc:
-            raise ValueError(f"--detectors: {exc}") from None
+    detectors = _detectors(names, precision)
     rotvec = rotation_vector_from_rotation(rotation_from_euler_xyz_deg(rig.tool_rotation_deg))
     world = SimWorld(rig.sim, SimRobot(SimClock(), [0.0, 0.0, 0.0], rotvec), seed)
     rng = np.random.default_rng([seed, 11])
