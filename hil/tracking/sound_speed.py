@@ -13,9 +13,10 @@ the array sees it); the phase of that comparison at the carrier is the element's
 finer than a sample. Residual delays within a half carrier period are unambiguous, which a first
 guess from any speed in 1300-1800 m/s meets once the apex has been placed at that speed (the
 placement absorbs most of a speed error into the apex position; what is left is the curvature).
-A weighted Gauss-Newton step on (x, z, c), with the residuals read again at the new curve, is
-done `iterations` times. Weights are the elements' coherent energy, so dead or saturated
-elements and those the waveform does not reach count for little.
+The times read are then fitted with the parabola (weighted least squares in t^2, linear in its
+three coefficients), and read again along the fitted curve, `iterations` times in all. Weights
+are the elements' coherent energy, so dead or saturated elements and those the waveform does not
+reach count for little.
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ SPEED_RANGE_M_S = (1300.0, 1800.0)    # what a header, a protocol number or an e
 class SpeedFitSettings:
     """The fit's tuned settings (part of the learned detector's `DetectorConfig`)."""
 
-    iterations: int = 3                # Gauss-Newton steps
+    iterations: int = 3                # readings of the arrival times, each followed by a parabola fit
     half_window_s: float = 1.2e-6      # each element's samples about its modelled arrival
     max_rms_cycles: float = 0.125      # a fit whose times scatter more than this (carrier cycles) did not lock on
     tukey_c: float = 4.685             # the biweight's cut-off, in robust standard deviations
@@ -78,16 +79,27 @@ def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, la
               axial_m: float, settings: SpeedFitSettings = SPEED_FIT) -> SpeedFit | None:
     """(x, z, c) of the waveform whose apex lies at (`lateral_m`, `axial_m`) at the frame's speed.
 
+    Each step reads the elements' arrival times about the current curve, then fits the parabola
+    c^2 t_i^2 = (x_i - x)^2 + z^2 to them, which is linear in (1/c^2, x/c^2, (x^2 + z^2)/c^2).
+    Why the parabola and not a linearised step on (x, z, c): far outside the aperture the curve
+    bends little, and a linear step from the assumed speed overshoots by a cycle or more, where
+    the carrier's phase no longer tells one cycle from the next; the parabola reproduces the times
+    that were read whatever the start, so the second reading is already within a fraction of a cycle.
+
     None when the arrival times do not determine a speed in `SPEED_RANGE_M_S` (too few elements
-    reached, or a fit that walks off).
+    reached, or times that scatter about every parabola).
     """
     xe = element_lateral_m(frame).astype(np.float64)
     fc = band.carrier_bin * frame.fs_hz / band.n_samples
     x, z, c = lateral_m, max(axial_m, 1e-3), frame.sound_speed_m_s
     half = max(2, math.ceil(settings.half_window_s * frame.fs_hz))
+    # t^2 = a x_i^2 + b x_i + k, solved on scaled units (x in half-apertures, t in microseconds):
+    # in metres and seconds the normal equations' condition number is near float64's limit
+    length_m = max(float(np.abs(xe).max()), 1e-6)
+    u = xe / length_m
+    design = np.stack([u * u, u, np.ones_like(u)], axis=1)
     for _ in range(settings.iterations):
-        dist = np.hypot(x - xe, z)
-        arrival_s = dist / c
+        arrival_s = np.hypot(x - xe, z) / c
         g, common_s = aligned_waveform(iq, frame, band, arrival_s, half)
         energy = np.abs(g)
         if float(energy.max()) <= 0.0:
@@ -96,37 +108,32 @@ def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, la
         w /= float(w.max())
         residual_s = common_s - np.angle(g) / (2 * math.pi * fc)        # measured minus modelled
         w *= _robust_weights(residual_s, w, settings.tukey_c)
-        # Gauss-Newton on t_i = dist_i / c over (x, z, 1/c): linear in the slowness
-        slowness = 1.0 / c
-        jac = np.stack([(x - xe) / dist * slowness, z / dist * slowness, dist], axis=1)
-        wj = jac * w[:, None]
-        normal = jac.T @ wj
-        rhs = wj.T @ residual_s
+        measured_us = 1e6 * (arrival_s + residual_s)
+        # weighted least squares in t^2: an error dt in a time is 2 t dt in its square
+        wt = w / np.maximum(4.0 * measured_us**2, 1e-30)
+        normal = design.T @ (design * wt[:, None])
         try:
-            step = np.linalg.solve(normal, rhs)
+            a_u, b_u, k_u = np.linalg.solve(normal, design.T @ (wt * measured_us**2))
         except np.linalg.LinAlgError:
             return None
-        x += float(step[0])
-        z += float(step[1])
-        slowness += float(step[2])
-        if not (slowness > 0 and z > 0):
+        a, b, k = 1e-12 * a_u / length_m**2, 1e-12 * b_u / length_m, 1e-12 * k_u    # back to s^2/m^2, s^2/m, s^2
+        if not a > 0:
             return None
-        c = 1.0 / slowness
+        x = -b / (2.0 * a)
+        z2 = k / a - x * x
+        if not z2 > 0:
+            return None
+        z, c = math.sqrt(z2), 1.0 / math.sqrt(a)
         if not SPEED_RANGE_M_S[0] * 0.9 <= c <= SPEED_RANGE_M_S[1] * 1.1:
             return None
-    dist = np.hypot(x - xe, z)
-    g, common_s = aligned_waveform(iq, frame, band, dist / c, half)
-    w = np.abs(g) ** 2
-    w /= max(float(w.max()), 1e-30)
-    residual_s = common_s - np.angle(g) / (2 * math.pi * fc)
-    rms = math.sqrt(float(w @ residual_s**2) / max(float(w.sum()), 1e-30))
-    jac = np.stack([(x - xe) / dist / c, z / dist / c, dist], axis=1)
-    normal = jac.T @ (jac * w[:, None])
+    # the times' scatter about the fitted parabola, and from it the variance of a (= slowness^2)
+    fitted_us = np.sqrt(np.maximum(design @ np.array([a_u, b_u, k_u]), 0.0))
+    rms = 1e-6 * math.sqrt(float(w @ (measured_us - fitted_us) ** 2) / max(float(w.sum()), 1e-30))
     try:
-        cov = np.linalg.inv(normal) * max(rms, 1e-10) ** 2
+        var_a_u = float(np.linalg.inv(normal)[0, 0]) * max(1e6 * rms, 1e-4) ** 2
     except np.linalg.LinAlgError:
         return None
-    var_slowness = float(cov[2, 2])
+    var_slowness = 1e-24 * var_a_u / length_m**4 / (4.0 * a)            # slowness = sqrt(a)
     if not (SPEED_RANGE_M_S[0] <= c <= SPEED_RANGE_M_S[1]) or var_slowness <= 0 or rms * fc > settings.max_rms_cycles:
         return None
     return SpeedFit(x, z, c, rms, 1.0 / var_slowness)
