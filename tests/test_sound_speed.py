@@ -76,6 +76,28 @@ def test_a_noiseless_source_is_fitted_to_a_fraction_of_a_metre_per_second():
     assert abs(fit.lateral_m - 2e-3) < 20e-6 and abs(fit.axial_m - 35e-3) < 30e-6
 
 
+@pytest.mark.parametrize(("medium", "lateral_mm", "axial_mm"), [
+    (1446.0, -64.0, 25.0), (1446.0, -64.0, 30.0), (1446.0, -60.0, 25.0), (1610.0, 66.0, 24.0),
+])
+def test_a_shallow_source_far_outside_is_fitted_from_its_placement_at_the_header_speed(medium, lateral_mm, axial_mm):
+    """Far outside, shallow: the arrival curve barely bends, and placed at 1540 the apex sits 8-17 mm away.
+
+    A linearised step on (x, z, c) from there overshot by a cycle or more and the fit failed for the
+    three slow media here; the parabola in t^2 reproduces the times read and lands within a fraction
+    of a cycle. Noiseless, the fit comes out within 0.5 m/s and 0.06 mm; the bounds are 1 m/s and
+    0.1 mm.
+    """
+    x, z = lateral_mm * 1e-3, axial_mm * 1e-3
+    frame = _frame(medium, x, z, 0, snr_db=None)
+    band = matched_band(frame.n_samples, frame.fs_hz, 2.7e6, 0.74)
+    x0, z0 = _apex_at_assumed_speed(medium, x, z)
+    assert math.hypot(x0 - x, z0 - z) > 7e-3
+    fit = fit_speed(baseband(frame, band), frame, band, x0, z0)
+    assert fit is not None
+    assert abs(fit.speed_m_s - medium) < 1.0
+    assert math.hypot(fit.lateral_m - x, fit.axial_m - z) < 0.1e-3
+
+
 def test_placing_at_another_speed_keeps_the_arrival_times():
     """The arrival curve read at another speed: the same times, up to the curvature no apex can match."""
     for x, z in ((0.0, 0.04), (0.03, 0.05), (-0.06, 0.08)):
