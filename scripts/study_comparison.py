@@ -16,6 +16,15 @@ refuses (its residual over `max_calibration_residual_mm`) is reported, and the s
 the nominal probe pose.
 
     .venv/bin/python scripts/study_comparison.py --bench protocols/sim_rig_bench.yaml --seeds 0 1 2
+
+Beside that table it prints what each detector's selected detection was, frame by frame over
+all seeds (`hil/sim_attribution.py`: a simulation-only analysis that reads the simulator's truth,
+which no detector, calibration or score reads): the true tip, the holder, the beaker wall's
+mirror image, a random reflection, clutter (the nearest within 2 mm, the match radius of `hil
+evaluate`), the laser's Q-switch pickup (no deeper than its ringing reaches), none, or nothing
+selected; each share with, in brackets, the part scoring above the
+validity rule's `min_score`; how often the tip was among the recorded candidates and a shallower
+one was selected instead. Everything printed goes to `OUT/bench.json` too.
 """
 
 from __future__ import annotations
@@ -26,6 +35,7 @@ import statistics
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 RIGS = ("protocols/sim_rig.yaml", "protocols/sim_rig_clutter.yaml")
 PROTOCOLS = {
@@ -55,12 +65,37 @@ def _mean(reports: list[dict[str, object]], key: str) -> float:
     return statistics.fmean(values) if values else float("nan")
 
 
+def _attribution_table(frames: dict[str, list[Any]], min_scores: dict[str, float]) -> dict[str, Any]:
+    """Print the attribution of each detector's selected detections; return the summaries."""
+    from hil.sim_attribution import MATCH_MM, summarise
+
+    names = ("tip", "holder", "wall_image", "random_reflection", "pickup", "none", "nothing_selected")
+    print(f"\nWhat the selected detection was (nearest absorber within {MATCH_MM} mm; in brackets: "
+          "scoring above the validity rule's min_score):")
+    print("| detector | frames | " + " | ".join(n.replace("_", " ") for n in names)
+          + " | tip among candidates (above min_score) | tip a candidate, a shallower one selected "
+          "| selected minus true depth, median (p10 / p90) |")
+    print("|---|---|" + "---|" * (len(names) + 3))
+    summaries: dict[str, Any] = {}
+    for name, per_frame in frames.items():
+        s = summarise(per_frame, min_scores[name])
+        summaries[name] = s
+        cells = [f"{100 * s['selected'][c]:.1f} % ({100 * s['selected_above_min_score'][c]:.1f})" for c in names]
+        off = s["axial_offset_mm"]
+        offset = f"{off['median']:+.2f} ({off['p10']:+.2f} / {off['p90']:+.2f}) mm" if off else "-"
+        print(f"| {name} | {s['frames']} | " + " | ".join(cells) + f" | {100 * s['tip_among_candidates']:.1f} % "
+              f"({100 * s['tip_candidate_above_min_score']:.1f}) | "
+              f"{100 * s['tip_candidate_but_shallower_selected']:.1f} % | {offset} |", flush=True)
+    return summaries
+
+
 def bench(rig: str, seeds: list[int], out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     cal = out / "calibration.json"
     subprocess.run([_hil(), "calibrate", "--rig", rig, "--out", str(cal), "--seed", str(seeds[0])], check=True,
                    stdout=subprocess.DEVNULL)
     from hil.config import load_protocol
+    from hil.sim_attribution import attribute_recording
 
     saved = json.loads(cal.read_text())
     residual = float(saved["rms_residual_mm"])
@@ -75,8 +110,14 @@ def bench(rig: str, seeds: list[int], out: Path) -> None:
           "| rejection, MAE axial / lateral without validity |")
     print("|---|---|---|---|")
     rows: dict[str, tuple[float, float, float]] = {}
+    attributed: dict[str, list[Any]] = {}
+    min_scores = {name: load_protocol(Path(p)).tracking.validity.min_score for name, p in PROTOCOLS.items()}
+    runs: dict[str, list[dict[str, object]]] = {}
     for name, protocol in PROTOCOLS.items():
-        reports = [_run(protocol, rig, s, out / f"{Path(protocol).stem}-{s}", calibration) for s in seeds]
+        dirs = [out / f"{Path(protocol).stem}-{s}" for s in seeds]
+        reports = [_run(protocol, rig, s, d, calibration) for s, d in zip(seeds, dirs, strict=True)]
+        runs[name] = reports
+        attributed[name] = [f for d in dirs for f in attribute_recording(d / "recording.mcap")]
         without = [r["without_validity"] for r in reports]  # type: ignore[misc]
         rej, ax, lat = 100 * _mean(reports, "rejection_rate"), _mean(reports, "mae_axial_mm"), _mean(
             reports, "mae_lateral_mm")
@@ -89,6 +130,18 @@ def bench(rig: str, seeds: list[int], out: Path) -> None:
     sa, sb = STUDY["point_source + proximal"], STUDY["amplitude_aware"]
     print(f"| ratio baseline / amplitude_aware | {a[0] / max(b[0], 1e-9):.1f} ({sa[0] / sb[0]:.1f}) | "
           f"{a[1] / b[1]:.1f} / {a[2] / b[2]:.1f} ({sa[1] / sb[1]:.1f} / {sa[2] / sb[2]:.1f}) | |")
+    summaries = _attribution_table(attributed, min_scores)
+    figures = {
+        "rig": rig, "seeds": seeds, "calibration": {"rms_residual_mm": residual, "lag_ms": saved.get("lag_ms"),
+                                                    "used": calibration is not None},
+        "detectors": {name: {"protocol": PROTOCOLS[name], "rejection_pct": rows[name][0],
+                             "mae_axial_mm": rows[name][1], "mae_lateral_mm": rows[name][2],
+                             "study": dict(zip(("rejection_pct", "mae_axial_mm", "mae_lateral_mm"), STUDY[name],
+                                               strict=True)),
+                             "per_seed": runs[name], "attribution": summaries[name]} for name in PROTOCOLS},
+    }
+    (out / "bench.json").write_text(json.dumps(figures, indent=2) + "\n")
+    print(f"\nfigures: {out / 'bench.json'}")
 
 
 def _cell(reports: list[dict[str, object]]) -> str:
