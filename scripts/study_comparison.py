@@ -73,9 +73,9 @@ def _attribution_table(frames: dict[str, list[Any]], min_scores: dict[str, float
     print(f"\nWhat the selected detection was (nearest absorber within {MATCH_MM} mm; in brackets: "
           "scoring above the validity rule's min_score):")
     print("| detector | frames | " + " | ".join(n.replace("_", " ") for n in names)
-          + " | tip among candidates (above min_score) | tip a candidate, a shallower one selected "
-          "| selected minus true depth, median (p10 / p90) |")
-    print("|---|---|" + "---|" * (len(names) + 3))
+          + " | tip among candidates (above min_score) | holder among candidates "
+          "| tip a candidate, a shallower one selected | selected minus true depth, median (p10 / p90) |")
+    print("|---|---|" + "---|" * (len(names) + 4))
     summaries: dict[str, Any] = {}
     for name, per_frame in frames.items():
         s = summarise(per_frame, min_scores[name])
@@ -84,7 +84,7 @@ def _attribution_table(frames: dict[str, list[Any]], min_scores: dict[str, float
         off = s["axial_offset_mm"]
         offset = f"{off['median']:+.2f} ({off['p10']:+.2f} / {off['p90']:+.2f}) mm" if off else "-"
         print(f"| {name} | {s['frames']} | " + " | ".join(cells) + f" | {100 * s['tip_among_candidates']:.1f} % "
-              f"({100 * s['tip_candidate_above_min_score']:.1f}) | "
+              f"({100 * s['tip_candidate_above_min_score']:.1f}) | {100 * s['holder_among_candidates']:.1f} % | "
               f"{100 * s['tip_candidate_but_shallower_selected']:.1f} % | {offset} |", flush=True)
     return summaries
 
