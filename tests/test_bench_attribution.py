@@ -132,7 +132,7 @@ def test_a_recordings_attribution_agrees_with_its_detections_read_with_rosbags(b
             continue
         d = msg.detections[msg.chosen]
         assert math.isclose(f.axial_offset_mm, 1e3 * (d.axial_m - tip.z), abs_tol=1e-9)
-        if f.category == "pickup":                 # the pickup rings 8 us: 12.3 mm at the header's 1540 m/s
+        if f.category == "pickup":                 # the pickup rings 8.2 us: 12.6 mm at the header's 1540 m/s
             assert d.axial_m < 12.6e-3
         if f.category == "tip":                    # the lit tip: from the geometric tip 3 mm up the (vertical) tool
             along = min(max(tip.z - d.axial_m, 0.0), 3e-3)
