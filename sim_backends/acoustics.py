@@ -333,9 +333,43 @@ def _template_table(
     return table, half
 
 
+@functools.lru_cache(maxsize=256)
+def _polyphase_table(
+    keys: tuple[int, ...], fs_hz: float, f0_hz: float, fractional_bandwidth: float
+) -> tuple[FloatArray, int]:
+    """`_template_table` split into its phases: (table, half), table (len(keys) * phases, 2 half + 1).
+
+    Row key_row * phases + p holds the fine grid at p, p + _OVERSAMPLE, p + 2 _OVERSAMPLE, ...: the
+    window of output samples of an arrival whose fraction of a sample puts the window's first
+    sample on fine point p. Within a window the fine offset steps by exactly _OVERSAMPLE per output
+    sample, so a window is one row here, looked up once per absorber and element (a row gather)
+    rather than once per sample; p runs 0.._OVERSAMPLE (both ends of a rounding).
+    """
+    table, half = _template_table(keys, fs_hz, f0_hz, fractional_bandwidth)
+    phases = _OVERSAMPLE + 1
+    fine = np.arange(phases)[:, None] + _OVERSAMPLE * np.arange(2 * half + 1)[None, :]
+    poly = np.ascontiguousarray(table[:, fine].reshape(len(keys) * phases, 2 * half + 1))
+    poly.setflags(write=False)
+    return poly, half
+
+
 # ---------------------------------------------------------------------------------------------
 # Rendering
 # ---------------------------------------------------------------------------------------------
+
+
+def _path_sound_speeds_m_s(
+    axial_m: npt.NDArray[np.float64], sound_speed_m_s: float, layers: Sequence[tuple[float, float]]
+) -> npt.NDArray[np.float64]:
+    """`path_sound_speed_m_s` of many depths at once, the same operations in the same order."""
+    z = np.abs(axial_m)
+    slowness_s, top = np.zeros_like(z), 0.0
+    for thickness_m, c in layers:
+        slowness_s += np.minimum(np.maximum(z - top, 0.0), thickness_m) / c
+        top += thickness_m
+    slowness_s += np.maximum(z - top, 0.0) / sound_speed_m_s
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(z > 0, z / slowness_s, sound_speed_m_s)
 
 
 def _absorber_rows(scenes: Sequence[Scene]) -> tuple[npt.NDArray[np.float64], list[int]]:
@@ -347,20 +381,28 @@ def _absorber_rows(scenes: Sequence[Scene]) -> tuple[npt.NDArray[np.float64], li
     into the frame buffer never sees a duplicate index.
     """
     by_slot: list[list[tuple[float, ...]]] = []
+    layered: list[int] = []                    # the frames whose absorbers need c_path
     for f, scene in enumerate(scenes):
-        c, t0, layers, scale = scene.sound_speed_m_s, scene.t0_s, scene.layers, scene.amplitude_scale
+        c, t0, scale = scene.sound_speed_m_s, scene.t0_s, scene.amplitude_scale
+        if scene.layers:
+            layered.append(f)
         for slot, a in enumerate(scene.absorbers):
             shift = a.shift_m if isinstance(a, ReflectionArtifact) else 0.0
             if slot == len(by_slot):
                 by_slot.append([])
-            c_path = path_sound_speed_m_s(a.axial_m, c, layers) if layers else c
             by_slot[slot].append(
-                (f, a.lateral_m, a.elevation_m, a.axial_m, shift, a.diameter_m, a.amplitude * scale, c, t0, c_path)
+                (f, a.lateral_m, a.elevation_m, a.axial_m, shift, a.diameter_m, a.amplitude * scale, c, t0, c)
             )
     bounds = [0]
     for rows in by_slot:
         bounds.append(bounds[-1] + len(rows))
     data = np.array([r for rows in by_slot for r in rows], dtype=np.float64).reshape(-1, 10)
+    if layered:
+        frame_of = data[:, 0].astype(np.int64)
+        for f in layered:
+            mine = np.flatnonzero(frame_of == f) if len(scenes) > 1 else slice(None)
+            scene = scenes[f]
+            data[mine, 9] = _path_sound_speeds_m_s(data[mine, 3], scene.sound_speed_m_s, scene.layers)
     return data, bounds
 
 
@@ -400,27 +442,28 @@ def _render_signal_into(geometry: ProbeGeometry, scenes: Sequence[Scene], buf: F
 
     durations = np.maximum(np.rint(diam[:, 0] / c[:, 0] * 1e9), 1).astype(np.int64).tolist()
     keys = tuple(sorted(set(durations)))
-    table, half = _template_table(keys, fs, f0, geometry.fractional_bandwidth)
-    width = table.shape[1]
-    row_of = {key: row for row, key in enumerate(keys)}
-    tpl_base = np.array([row_of[d] * width for d in durations], dtype=np.int64)
-    centre = (width - 1) // 2
-    k = np.arange(2 * half + 1)
+    table, half = _polyphase_table(keys, fs, f0, geometry.fractional_bandwidth)
+    phases = _OVERSAMPLE + 1
+    row_of = {key: row * phases for row, key in enumerate(keys)}
+    tpl_base = np.array([row_of[d] for d in durations], dtype=np.int64)
+    n_k = 2 * half + 1
     pad = (n_rows - geometry.n_samples) // 2
     start = np.floor(arrival).astype(np.int64) - half
     np.maximum(start, -pad, out=start)
-    np.minimum(start, geometry.n_samples + pad - k.size, out=start)
-    n = start[:, :, None] + k                                         # (A, ch, K) sample indices
-    fine = np.rint((n - arrival[:, :, None]) * _OVERSAMPLE).astype(np.int64)
-    fine += centre
-    np.maximum(fine, 0, out=fine)                                     # only windows moved by the
-    np.minimum(fine, width - 1, out=fine)                             # clamp above reach the ends
-    fine += tpl_base[:, None, None]
-    values = table.reshape(-1)[fine]
+    np.minimum(start, geometry.n_samples + pad - n_k, out=start)
+    # the window's first sample on the fine grid: 0.._OVERSAMPLE where the clamp above left it;
+    # a window the clamp moved lies wholly in the pad rows (pad >= its length) and is dropped
+    first = np.rint((start - arrival) * _OVERSAMPLE)
+    first += (half + 1) * _OVERSAMPLE
+    np.clip(first, 0, _OVERSAMPLE, out=first)
+    phase_row = first.astype(np.int64)
+    phase_row += tpl_base[:, None]
+    values = table[phase_row]                                         # (A, ch, K)
     values *= gain.astype(np.float32)[:, :, None]
-    row0 = (frame_of * n_rows + pad) * n_ch
-    flat_idx = n * n_ch
-    flat_idx += (row0[:, None] + np.arange(n_ch))[:, :, None]
+    window0 = start + (frame_of * n_rows + pad)[:, None]               # (A, ch) buffer row
+    window0 *= n_ch
+    window0 += np.arange(n_ch)
+    flat_idx = window0[:, :, None] + np.arange(0, n_k * n_ch, n_ch)   # (A, ch, K) flat buffer index
 
     out = buf.reshape(-1)
     for lo, hi in itertools.pairwise(bounds):

@@ -45,10 +45,13 @@ class Electronics:
 
 
 @functools.lru_cache(maxsize=2)
-def noise_table(fs_hz: float, band_hz: tuple[float, float], n_samples: int, n_channels: int) -> FloatArray:
-    """(rows + n_samples, n_channels) band-passed white Gaussian noise, unit rms, each column independent.
+def noise_table(fs_hz: float, band_hz: tuple[float, float], n_samples: int, n_channels: int,
+                rms_counts: float = 1.0) -> FloatArray:
+    """(rows + n_samples, n_channels) band-passed white Gaussian noise, `rms_counts` rms, each column independent.
 
-    A fixed seed: the same table on every machine. Built once per process (about 17 MB for 64 channels).
+    A fixed seed: the same table on every machine. Built once per process (about 17 MB for 64
+    channels) at the floor's own rms, so a frame adds (or, for its negative sign, subtracts) its
+    rows as they are: one pass over the frame, not a scaled copy and then a pass.
     """
     n = NOISE_TABLE_ROWS + n_samples
     white = np.random.default_rng(20260).standard_normal((n, n_channels), dtype=np.float32)
@@ -62,6 +65,8 @@ def noise_table(fs_hz: float, band_hz: tuple[float, float], n_samples: int, n_ch
     seq = np.fft.irfft(spectrum * weight[:, None], n, axis=0)
     seq /= np.sqrt(np.mean(seq * seq, axis=0, keepdims=True))
     table: FloatArray = np.ascontiguousarray(seq, dtype=np.float32)
+    if rms_counts != 1.0:
+        table *= np.float32(rms_counts)
     table.setflags(write=False)
     return table
 
@@ -85,12 +90,15 @@ def add_electronics(frames: FloatArray, fs_hz: float, electronics: Electronics, 
     """
     n_frames, n_samples, n_ch = frames.shape
     if electronics.noise_floor_counts > 0:
-        table = noise_table(fs_hz, electronics.noise_band_hz, n_samples, n_ch)
+        table = noise_table(fs_hz, electronics.noise_band_hz, n_samples, n_ch, electronics.noise_floor_counts)
         offsets = np.asarray(rng.integers(0, NOISE_TABLE_ROWS, size=n_frames))
         signs = np.asarray(rng.integers(0, 2, size=n_frames)) * 2 - 1
         for j in range(n_frames):
-            scale = np.float32(signs[j] * electronics.noise_floor_counts)
-            frames[j] += table[offsets[j] : offsets[j] + n_samples] * scale
+            rows = table[offsets[j] : offsets[j] + n_samples]
+            if signs[j] > 0:
+                frames[j] += rows
+            else:
+                frames[j] -= rows
     if electronics.pickup_counts != 0:
         trace = pickup_trace(n_samples, fs_hz, electronics.pickup_counts, electronics.pickup_ring_s,
                              electronics.pickup_frequency_hz)

@@ -97,6 +97,7 @@ class SimRobot:
         self._path_noise = _SmoothNoise(rng, self.errors.path_error_m, _PATH_ERROR_HZ)
         self._rest_m = np.asarray(start_position_m, dtype=np.float64)
         self._rotvec = tuple(float(v) for v in rotvec)
+        self._rotation_of: tuple[tuple[float, ...], np.ndarray] | None = None   # (rotvec, its matrix)
         self._segments: list[_Segment] = []
         self._connected = False
         # the controller's view, as a UR reports it (drivers/robot/ur_safety.py decodes it)
@@ -225,13 +226,22 @@ class SimRobot:
             speed = float(np.linalg.norm(self.position_at(t_ns + step_ns) - self.position_at(t_ns - step_ns))) / 2e-3
             offset = offset + self._path_noise.at(t_s) * (speed / PATH_ERROR_REFERENCE_M_S)
         if any(e.tcp_offset_error_m):
-            offset = offset + rotation_from_rotation_vector(self._rotvec) @ np.asarray(e.tcp_offset_error_m)
+            offset = offset + self._rotation() @ np.asarray(e.tcp_offset_error_m)
         return np.asarray(here + offset, dtype=np.float64)
 
     @property
     def tool_rotation(self) -> np.ndarray:
         """The tool's orientation in `base` (3 x 3), as last commanded."""
-        return rotation_from_rotation_vector(self._rotvec)
+        return self._rotation().copy()
+
+    def _rotation(self) -> np.ndarray:
+        """The matrix of the commanded rotation vector, kept until a move commands another one:
+        the world asks for it on every pulse, and a sweep holds one orientation."""
+        rotvec, cached = self._rotvec, self._rotation_of
+        if cached is None or cached[0] != rotvec:
+            cached = (rotvec, rotation_from_rotation_vector(rotvec))
+            self._rotation_of = cached
+        return cached[1]
 
     def motion_end_ns(self) -> int:
         with self._lock:

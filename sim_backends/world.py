@@ -122,18 +122,17 @@ def tool_absorbers(settings: SimSettings, tip_in_probe_m: tuple[float, float, fl
     spec = tool.tip
     diameter_m = (spec.diameter_mm if spec.diameter_mm is not None else s.tip_diameter_mm) / 1000.0
     n = spec.spheres if spec.length_mm > 0 else 1
-    tip_point = np.array([x, y, z])
+    ux, uy, uz = (float(v) for v in proximal_in_probe)   # floats: a handful of points, every pulse
     spheres = []
     for k in range(n):
         along_m = spec.length_mm / 1000.0 * (k / (n - 1) if n > 1 else 0.0)
-        p = tip_point + along_m * proximal_in_probe
-        spheres.append(Sphere(float(p[0]), float(p[2]), diameter_m, amplitude, elevation_m=float(p[1])))
+        spheres.append(Sphere(x + along_m * ux, z + along_m * uz, diameter_m, amplitude, elevation_m=y + along_m * uy))
     out = list(spheres)
     if tool.holder is not None:
         h = tool.holder
-        p = tip_point + h.offset_mm / 1000.0 * proximal_in_probe
-        out.append(Sphere(float(p[0]), float(p[2]), h.diameter_mm / 1000.0,
-                          amplitude * float(rng.uniform(*h.amplitude)), elevation_m=float(p[1]), kind="holder"))
+        along_m = h.offset_mm / 1000.0
+        out.append(Sphere(x + along_m * ux, z + along_m * uz, h.diameter_mm / 1000.0,
+                          amplitude * float(rng.uniform(*h.amplitude)), elevation_m=y + along_m * uy, kind="holder"))
     return out, spheres[0]
 
 
