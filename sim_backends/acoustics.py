@@ -364,23 +364,27 @@ def _path_sound_speeds_m_s(
     """`path_sound_speed_m_s` of many depths at once, the same operations in the same order."""
     z = np.abs(axial_m)
     slowness_s, top = np.zeros_like(z), 0.0
-    for thickness_m, c in layers:
-        slowness_s += np.minimum(np.maximum(z - top, 0.0), thickness_m) / c
+    for thickness_m, c in (*layers, (math.inf, sound_speed_m_s)):     # the medium: below every layer
+        inside = np.subtract(z, top)
+        np.maximum(inside, 0.0, out=inside)
+        np.minimum(inside, thickness_m, out=inside)
+        inside /= c
+        slowness_s += inside
         top += thickness_m
-    slowness_s += np.maximum(z - top, 0.0) / sound_speed_m_s
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(z > 0, z / slowness_s, sound_speed_m_s)
+    out = np.full_like(z, sound_speed_m_s)
+    np.divide(z, slowness_s, out=out, where=z > 0)
+    return out
 
 
-def _absorber_rows(scenes: Sequence[Scene]) -> tuple[npt.NDArray[np.float64], list[int]]:
-    """One row per absorber, ordered by its slot within its scene, and where each slot starts.
+def _absorber_rows(scenes: Sequence[Scene]) -> npt.NDArray[np.float64]:
+    """One row per absorber, ordered by its slot within its scene (all first absorbers, then all
+    second ones, ...).
 
     Columns: frame, lateral, elevation, axial, shift, diameter, amplitude, c, t0, c along the path
-    from the probe face (the medium's c without layers). Ordering by slot
-    makes each slot a contiguous block in which no two absorbers share a frame, so the scatter-add
-    into the frame buffer never sees a duplicate index.
+    from the probe face (the medium's c without layers). The order is the order in which
+    overlapping windows add into a frame, so a frame's sums round alike whatever the batch.
     """
-    by_slot: list[list[tuple[float, ...]]] = []
+    by_slot: list[list[float]] = []            # each slot's rows, one after the other
     layered: list[int] = []                    # the frames whose absorbers need c_path
     for f, scene in enumerate(scenes):
         c, t0, scale = scene.sound_speed_m_s, scene.t0_s, scene.amplitude_scale
@@ -390,20 +394,39 @@ def _absorber_rows(scenes: Sequence[Scene]) -> tuple[npt.NDArray[np.float64], li
             shift = a.shift_m if isinstance(a, ReflectionArtifact) else 0.0
             if slot == len(by_slot):
                 by_slot.append([])
-            by_slot[slot].append(
+            by_slot[slot].extend(
                 (f, a.lateral_m, a.elevation_m, a.axial_m, shift, a.diameter_m, a.amplitude * scale, c, t0, c)
             )
-    bounds = [0]
-    for rows in by_slot:
-        bounds.append(bounds[-1] + len(rows))
-    data = np.array([r for rows in by_slot for r in rows], dtype=np.float64).reshape(-1, 10)
+    n_values = sum(len(rows) for rows in by_slot)
+    data = np.fromiter(itertools.chain.from_iterable(by_slot), np.float64, n_values).reshape(-1, 10)
     if layered:
         frame_of = data[:, 0].astype(np.int64)
         for f in layered:
             mine = np.flatnonzero(frame_of == f) if len(scenes) > 1 else slice(None)
             scene = scenes[f]
             data[mine, 9] = _path_sound_speeds_m_s(data[mine, 3], scene.sound_speed_m_s, scene.layers)
-    return data, bounds
+    return data
+
+
+@functools.lru_cache(maxsize=16)
+def _element_row_m(n_elements: int, pitch_m: float) -> npt.NDArray[np.float64]:
+    """(1, n_elements) element positions, made once: every frame asks for them."""
+    row = probe.element_lateral_m(n_elements, pitch_m)[None, :].copy()
+    row.setflags(write=False)
+    return row
+
+
+def _per_element(
+    per_scene: Sequence[npt.NDArray[np.float64] | None], fill: float, frame_of: npt.NDArray[np.int64], n_ch: int
+) -> npt.NDArray[np.float64] | None:
+    """Each absorber's row of its scene's per-element values (`fill` where a scene has none), None
+    where no scene has any; one scene's own (n_ch,) row, which broadcasts alike."""
+    if all(v is None for v in per_scene):
+        return None
+    if len(per_scene) == 1:
+        return np.asarray(per_scene[0], dtype=np.float64)
+    table = np.array([np.full(n_ch, fill) if v is None else v for v in per_scene], dtype=np.float64)
+    return table[frame_of]
 
 
 def _render_signal_into(geometry: ProbeGeometry, scenes: Sequence[Scene], buf: FloatArray) -> None:
@@ -412,23 +435,21 @@ def _render_signal_into(geometry: ProbeGeometry, scenes: Sequence[Scene], buf: F
     `buf` has `pad` spare rows before and after the recorded samples; windows that fall partly
     or wholly outside the recording land there and are dropped with them.
     """
-    data, bounds = _absorber_rows(scenes)
+    data = _absorber_rows(scenes)
     if data.shape[0] == 0:
         return
     lat, elev, axial, shift, diam, amp, c, t0, c_path = (data[:, k : k + 1] for k in range(1, 10))
     n_ch, n_rows = geometry.n_elements, buf.shape[1]
-    xe = geometry.element_lateral_m[None, :]
     fs, f0 = geometry.fs_hz, geometry.centre_frequency_hz
 
-    dx = xe - lat
+    dx = _element_row_m(n_ch, geometry.pitch_m) - lat
     rho = np.sqrt(dx * dx + axial * axial)                           # in the lateral-axial plane
     dist = np.sqrt(rho * rho + elev * elev)
     arrival = (dist / c_path + shift / c - t0) * fs                  # samples, centre of the absorber
     frame_of = data[:, 0].astype(np.int64)
-    delays = [s.element_delay_s for s in scenes]
-    if any(d is not None for d in delays):
-        table_s = np.array([np.zeros(n_ch) if d is None else d for d in delays], dtype=np.float64)
-        arrival += table_s[frame_of] * fs
+    delay_s = _per_element([s.element_delay_s for s in scenes], 0.0, frame_of, n_ch)
+    if delay_s is not None:
+        arrival += delay_s * fs
     rho = np.maximum(rho, 1e-9)
     cos_t = np.maximum(axial / rho, 0.0)                             # obliquity; nothing from behind
     directivity = np.sinc(geometry.element_width_m * f0 / c * (dx / rho)) * cos_t
@@ -436,38 +457,39 @@ def _render_signal_into(geometry: ProbeGeometry, scenes: Sequence[Scene], buf: F
     elevation = np.exp(-0.5 * np.square(elev / sigma_y))
     spreading = geometry.reference_distance_m / np.maximum(dist, 1e-6)
     gain = ((amp * geometry.adc_counts_per_unit) * elevation) * directivity * spreading
-    gains = [s.element_gain for s in scenes]
-    if any(g is not None for g in gains):
-        gain *= np.array([np.ones(n_ch) if g is None else g for g in gains], dtype=np.float64)[frame_of]
+    element_gain = _per_element([s.element_gain for s in scenes], 1.0, frame_of, n_ch)
+    if element_gain is not None:
+        gain *= element_gain
 
     durations = np.maximum(np.rint(diam[:, 0] / c[:, 0] * 1e9), 1).astype(np.int64).tolist()
     keys = tuple(sorted(set(durations)))
     table, half = _polyphase_table(keys, fs, f0, geometry.fractional_bandwidth)
     phases = _OVERSAMPLE + 1
     row_of = {key: row * phases for row, key in enumerate(keys)}
-    tpl_base = np.array([row_of[d] for d in durations], dtype=np.int64)
     n_k = 2 * half + 1
     pad = (n_rows - geometry.n_samples) // 2
-    start = np.floor(arrival).astype(np.int64) - half
+    start = np.floor(arrival).astype(np.int64)
+    start -= half
     np.maximum(start, -pad, out=start)
     np.minimum(start, geometry.n_samples + pad - n_k, out=start)
     # the window's first sample on the fine grid: 0.._OVERSAMPLE where the clamp above left it;
     # a window the clamp moved lies wholly in the pad rows (pad >= its length) and is dropped
-    first = np.rint((start - arrival) * _OVERSAMPLE)
+    first = np.subtract(start, arrival)
+    first *= _OVERSAMPLE
+    np.rint(first, out=first)
     first += (half + 1) * _OVERSAMPLE
-    np.clip(first, 0, _OVERSAMPLE, out=first)
+    np.maximum(first, 0, out=first)
+    np.minimum(first, _OVERSAMPLE, out=first)
     phase_row = first.astype(np.int64)
-    phase_row += tpl_base[:, None]
+    phase_row += np.array([row_of[d] for d in durations], dtype=np.int64)[:, None]
     values = table[phase_row]                                         # (A, ch, K)
     values *= gain.astype(np.float32)[:, :, None]
-    window0 = start + (frame_of * n_rows + pad)[:, None]               # (A, ch) buffer row
-    window0 *= n_ch
-    window0 += np.arange(n_ch)
-    flat_idx = window0[:, :, None] + np.arange(0, n_k * n_ch, n_ch)   # (A, ch, K) flat buffer index
+    window0 = start * n_ch                                            # (A, ch): the window's first
+    window0 += (frame_of * (n_rows * n_ch) + pad * n_ch)[:, None] + np.arange(n_ch)   # flat index
+    flat_idx = window0[:, :, None] + np.arange(0, n_k * n_ch, n_ch)   # (A, ch, K)
 
-    out = buf.reshape(-1)
-    for lo, hi in itertools.pairwise(bounds):
-        out[flat_idx[lo:hi]] += values[lo:hi]
+    # unbuffered: where windows overlap, each adds in turn, in the rows' order (slot by slot)
+    np.add.at(buf.reshape(-1), flat_idx.reshape(-1), values.reshape(-1))
 
 
 def _quantise_into(geometry: ProbeGeometry, frames: FloatArray, out: npt.NDArray[np.int16]) -> None:

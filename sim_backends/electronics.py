@@ -83,6 +83,15 @@ def pickup_trace(n_samples: int, fs_hz: float, peak_counts: float, ring_s: float
     return out
 
 
+@functools.lru_cache(maxsize=16)
+def _pickup_burst(n_samples: int, fs_hz: float, peak_counts: float, ring_s: float, frequency_hz: float) -> FloatArray:
+    """`pickup_trace` up to its last nonzero sample, as a column (rows, 1) to add to every channel."""
+    trace = pickup_trace(n_samples, fs_hz, peak_counts, ring_s, frequency_hz)
+    n = int(np.flatnonzero(trace).max()) + 1 if np.any(trace) else 0
+    burst: FloatArray = trace[:n, None]
+    return burst
+
+
 def add_electronics(frames: FloatArray, fs_hz: float, electronics: Electronics, rng: np.random.Generator) -> None:
     """Add the floor and the pickup to `frames` (frames, samples, channels), in place.
 
@@ -100,7 +109,6 @@ def add_electronics(frames: FloatArray, fs_hz: float, electronics: Electronics, 
             else:
                 frames[j] -= rows
     if electronics.pickup_counts != 0:
-        trace = pickup_trace(n_samples, fs_hz, electronics.pickup_counts, electronics.pickup_ring_s,
-                             electronics.pickup_frequency_hz)
-        n = int(np.flatnonzero(trace).max()) + 1 if np.any(trace) else 0
-        frames[:, :n, :] += trace[:n, None]
+        burst = _pickup_burst(n_samples, fs_hz, electronics.pickup_counts, electronics.pickup_ring_s,
+                              electronics.pickup_frequency_hz)
+        frames[:, : burst.shape[0], :] += burst
