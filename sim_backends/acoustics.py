@@ -85,6 +85,7 @@ _IR_SUPPORT_SIGMAS = 4.0
 # Frames rendered together: large enough to amortise Python overhead, small enough that the
 # float32 work buffer (about 270 kB per frame) stays in cache-friendly territory.
 _CHUNK_FRAMES = 32
+_EPS = float(np.finfo(np.float64).eps)      # np.sinc's stand-in for a zero argument
 
 
 @dataclass(frozen=True)
@@ -452,7 +453,12 @@ def _render_signal_into(geometry: ProbeGeometry, scenes: Sequence[Scene], buf: F
         arrival += delay_s * fs
     rho = np.maximum(rho, 1e-9)
     cos_t = np.maximum(axial / rho, 0.0)                             # obliquity; nothing from behind
-    directivity = np.sinc(geometry.element_width_m * f0 / c * (dx / rho)) * cos_t
+    sinc_arg = geometry.element_width_m * f0 / c * (dx / rho)
+    sinc_arg *= np.pi                                                 # np.sinc's steps, without
+    np.copyto(sinc_arg, _EPS, where=sinc_arg == 0)                    # its wrapper's overhead
+    directivity = np.sin(sinc_arg)
+    directivity /= sinc_arg
+    directivity *= cos_t
     sigma_y = geometry.elevation_sigma_m(axial, c)
     elevation = np.exp(-0.5 * np.square(elev / sigma_y))
     spreading = geometry.reference_distance_m / np.maximum(dist, 1e-6)
@@ -591,6 +597,8 @@ def _add_noise(
 
     Frames without noise draw nothing, so batching never shifts the random stream.
     """
+    if geometry.noise_floor_counts == 0 and all(snr is None for snr in snr_db):
+        return
     var = np.full(len(snr_db), geometry.noise_floor_counts**2)
     for j, snr in enumerate(snr_db):
         if snr is not None and math.isfinite(snr):

@@ -38,11 +38,26 @@ from sim_backends.settings import AberrationSpec, ReflectorSpec, SimSettings
 PROXIMAL_IN_TOOL = np.array([0.0, 0.0, -1.0])     # the TCP's z points out of the flange, to the tip
 
 
+_WORD = 1 << 32
+
+
+def pulse_stream(seed: int, pulse_id: int, purpose: int) -> np.random.Generator:
+    """`np.random.default_rng([seed, pulse_id, purpose])`, the same stream, made in two thirds of the time.
+
+    A seed sequence turns each entry of a list into 32-bit words one at a time; an array of
+    uint32 entries, where each fits one word, is those words already. Three streams per pulse.
+    """
+    if 0 <= seed < _WORD and 0 <= pulse_id < _WORD and 0 <= purpose < _WORD:
+        words = np.array((seed, pulse_id, purpose), dtype=np.uint32)
+        return np.random.Generator(np.random.PCG64(np.random.SeedSequence(words)))
+    return np.random.default_rng([seed, pulse_id, purpose])
+
+
 def energy_factor(seed: int, pulse_id: int, sd: float) -> float:
     """Pulse `pulse_id`'s energy over the nominal: the world's signal and the laser's reported energy share it."""
     if sd <= 0:
         return 1.0
-    draw = float(np.random.default_rng([seed, pulse_id, 3]).standard_normal())
+    draw = float(pulse_stream(seed, pulse_id, 3).standard_normal())
     return max(0.05, 1.0 + sd * draw)
 
 
@@ -206,7 +221,7 @@ class SimWorld:
 
     def scene_at(self, tip_in_probe_m: tuple[float, float, float],
                  pulse_id: int) -> tuple[list[Absorber], float | None]:
-        rng = np.random.default_rng([self.seed, pulse_id, 1])
+        rng = pulse_stream(self.seed, pulse_id, 1)
         return scene_around_tip(self.settings, tip_in_probe_m, rng, self.proximal_in_probe())
 
     def render_frame(self, pulse_id: int, t_ns: int) -> ChannelFrame:
@@ -218,7 +233,7 @@ class SimWorld:
         g = self.geometry
         scene = Scene(tuple(absorbers), self.settings.sound_speed_m_s, snr_db, 0.0, self.layers,
                       self.aberration.delays_s(t_ns), self.element_gain, self.energy_factor(pulse_id))
-        samples = render_frames(g, [scene], np.random.default_rng([self.seed, pulse_id, 2]),
+        samples = render_frames(g, [scene], pulse_stream(self.seed, pulse_id, 2),
                                 electronics=self.electronics)[0]
         self.frames_rendered += 1
         return ChannelFrame(
