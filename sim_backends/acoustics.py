@@ -364,6 +364,18 @@ def _path_sound_speeds_m_s(
 ) -> npt.NDArray[np.float64]:
     """`path_sound_speed_m_s` of many depths at once, the same operations in the same order."""
     z = np.abs(axial_m)
+    layers_m = sum(thickness_m for thickness_m, _ in layers)
+    if z.size and float(z.min()) > 1.001 * layers_m:
+        # all below the layers, clear of float rounding at their edges: each layer adds its whole
+        # thickness's slowness, in order, as the general loop would
+        slowness_layers_s, top = 0.0, 0.0
+        for thickness_m, c in layers:
+            slowness_layers_s += thickness_m / c
+            top += thickness_m
+        below = z - top
+        below /= sound_speed_m_s
+        below += slowness_layers_s
+        return np.divide(z, below)
     slowness_s, top = np.zeros_like(z), 0.0
     for thickness_m, c in (*layers, (math.inf, sound_speed_m_s)):     # the medium: below every layer
         inside = np.subtract(z, top)
