@@ -100,11 +100,13 @@ def add_electronics(frames: FloatArray, fs_hz: float, electronics: Electronics, 
     n_frames, n_samples, n_ch = frames.shape
     if electronics.noise_floor_counts > 0:
         table = noise_table(fs_hz, electronics.noise_band_hz, n_samples, n_ch, electronics.noise_floor_counts)
+        offsets: list[int]
+        signs: list[int]
         if n_frames == 1:           # the same draws as with size=1, without its array's cost
             offsets, signs = [int(rng.integers(0, NOISE_TABLE_ROWS))], [int(rng.integers(0, 2)) * 2 - 1]
         else:
-            offsets = rng.integers(0, NOISE_TABLE_ROWS, size=n_frames).tolist()
-            signs = (rng.integers(0, 2, size=n_frames) * 2 - 1).tolist()
+            offsets = [int(v) for v in np.asarray(rng.integers(0, NOISE_TABLE_ROWS, size=n_frames))]
+            signs = [int(v) * 2 - 1 for v in np.asarray(rng.integers(0, 2, size=n_frames))]
         for j in range(n_frames):
             rows = table[offsets[j] : offsets[j] + n_samples]
             if signs[j] > 0:
