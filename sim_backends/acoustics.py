@@ -362,8 +362,10 @@ def _polyphase_table(
 def _path_sound_speeds_m_s(
     axial_m: npt.NDArray[np.float64], sound_speed_m_s: float, layers: Sequence[tuple[float, float]]
 ) -> npt.NDArray[np.float64]:
-    """`path_sound_speed_m_s` of many depths at once, the same operations in the same order."""
+    """`path_sound_speed_m_s` of many depths at once, to the last bit."""
     z = np.abs(axial_m)
+    if not layers:
+        return np.full_like(z, sound_speed_m_s)
     layers_m = sum(thickness_m for thickness_m, _ in layers)
     if z.size and float(z.min()) > 1.001 * layers_m:
         # all below the layers, clear of float rounding at their edges: each layer adds its whole

@@ -85,7 +85,7 @@ def test_a_batch_of_world_like_scenes_renders_as_each_scene_alone():
     assert batch.any()
 
 
-@pytest.mark.parametrize("layers", [((1e-3, 1000.0),), ((1e-3, 1000.0), (2e-3, 1600.0)),
+@pytest.mark.parametrize("layers", [(), ((1e-3, 1000.0),), ((1e-3, 1000.0), (2e-3, 1600.0)),
                                     ((0.7e-3, 1100.0), (0.3e-3, 900.0), (5e-3, 1450.0))])
 def test_path_speeds_of_many_depths_are_those_of_one_at_a_time(layers):
     rng = np.random.default_rng(2)
