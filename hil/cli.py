@@ -321,22 +321,43 @@ def dataset(
     from_recordings: Annotated[bool, typer.Option("--from-recordings", help="label the frames of calibrated "
                                                   "recordings (the robot's tip at each pulse) instead of "
                                                   "rendering")] = False,
+    rig: Annotated[Path | None, typer.Option("--rig", help="render frames of this simulated rig's world (the tip "
+                                             "at random places in its workspace), labelled from its truth, "
+                                             "instead of Table I frames")] = None,
+    jitter: Annotated[bool | None, typer.Option("--jitter/--no-jitter", help="with --rig: vary the bench's "
+                                                "uncertain geometry per frame (default on; docs/rig_dataset.md)")
+                      ] = None,
     frames: Annotated[int, typer.Option(help="number of frames")] = 20000,
     seed: Annotated[int, typer.Option(help="random seed (shard k uses default_rng([seed, k]))")] = 0,
-    variant: Annotated[str, typer.Option(help="amplitude_aware (Table I) or point_source (0.1 mm)")] = (
-        "amplitude_aware"),
+    variant: Annotated[str | None, typer.Option(help="amplitude_aware (Table I, the default) or point_source "
+                                                "(0.1 mm)")] = None,
     shard_frames: Annotated[int, typer.Option(help="frames per shard")] = 2000,
-    assumed_sound_speed: Annotated[float, typer.Option(help=ASSUMED_SPEED_HELP)] = 1540.0,
+    assumed_sound_speed: Annotated[float | None, typer.Option(help=ASSUMED_SPEED_HELP + " (default 1540)")] = None,
 ) -> None:
     """Render a simulated training or test set for the learned detector, or label recorded runs."""
-    from hil.tracking.learned.commands import dataset_command, recorded_dataset_command
+    from hil.tracking.learned.commands import dataset_command, recorded_dataset_command, rig_dataset_command
 
     if from_recordings:
+        for given, name in ((rig, "--rig"), (jitter, "--jitter/--no-jitter")):
+            if given is not None:
+                raise _bad_input(f"{name}: not with --from-recordings (recorded frames are labelled, not rendered)")
         recorded_dataset_command(list(runs or []), out, shard_frames, console, _bad_input)
         return
     if runs:
         raise _bad_input(f"{runs[0]}: recordings are read only with --from-recordings")
-    dataset_command(out, frames, seed, variant, shard_frames, console, _bad_input, assumed_sound_speed)
+    if rig is not None:
+        if variant is not None:
+            raise _bad_input("--variant: not with --rig (the rig's world makes the scenes)")
+        if assumed_sound_speed is not None:
+            raise _bad_input("--assumed-sound-speed: not with --rig (the headers carry the rig's "
+                             "sim.assumed_sound_speed_m_s)")
+        rig_dataset_command(rig, out, frames, seed, shard_frames, True if jitter is None else jitter, console,
+                            _bad_input)
+        return
+    if jitter is not None:
+        raise _bad_input("--jitter/--no-jitter: only with --rig (Table I frames draw their own scenes)")
+    dataset_command(out, frames, seed, variant or "amplitude_aware", shard_frames, console, _bad_input,
+                    1540.0 if assumed_sound_speed is None else assumed_sound_speed)
 
 
 @app.command()

@@ -50,6 +50,39 @@ def dataset_command(out: Path, frames: int, seed: int, variant: str, shard_frame
                   f"({frames / wall:.0f} frames/s)")
 
 
+def rig_dataset_command(rig_path: Path, out: Path, frames: int, seed: int, shard_frames: int, jitter: bool,
+                        console: Console, bad_input: BadInput) -> None:
+    """`hil dataset --rig RIG`: labelled frames of a simulated rig's world; every option checked first."""
+    from hil.config import ConfigError, load_rig
+    from hil.tracking.learned.rig_dataset import RigJitter, write_rig_dataset
+
+    if frames < 1:
+        raise bad_input(f"--frames: {frames} is not a positive number of frames")
+    if shard_frames < 1:
+        raise bad_input(f"--shard-frames: {shard_frames} is not a positive number of frames")
+    if seed < 0:
+        raise bad_input(f"--seed: {seed} is negative (seeds are 0 or more)")
+    if out.exists() and not out.is_dir():
+        raise bad_input(f"--out {out}: exists and is not a folder")
+    if (out / "manifest.json").exists():
+        raise bad_input(f"--out {out}: already holds a dataset (nothing is overwritten)")
+    try:
+        rig = load_rig(rig_path)
+    except ConfigError as exc:
+        raise bad_input(f"--rig: {exc}") from None
+    if rig.sim is None:
+        raise bad_input(f"--rig {rig_path}: not a simulated rig (no sim section): only a simulated world is rendered")
+    t = time.perf_counter()
+    with _progress(console) as bar:
+        task = bar.add_task(f"rendering {rig.name}", total=frames, info="")
+        manifest = write_rig_dataset(rig, rig_path.name, out, frames, seed, shard_frames,
+                                     RigJitter() if jitter else None,
+                                     progress=lambda done: bar.update(task, completed=done))
+    wall = time.perf_counter() - t
+    console.print(f"{frames} frames of {rig.name}'s world ({'jittered' if jitter else 'as its file says'}, "
+                  f"{len(manifest['shards'])} shards) in {out} in {wall:.1f} s")  # type: ignore[arg-type]
+
+
 def recorded_dataset_command(runs: list[Path], out: Path, shard_frames: int, console: Console,
                              bad_input: BadInput) -> None:
     """`hil dataset --from-recordings RUN ...`: every run checked and labelled before anything is written."""
@@ -94,9 +127,11 @@ def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: i
     from hil.tracking.learned.dataset import load_manifest
     from hil.tracking.learned.head_fit import fit_head
     from hil.tracking.learned.recorded import RECORDED_VARIANT
+    from hil.tracking.learned.rig_dataset import is_rig_world
     from hil.tracking.learned.train import TrainConfig, train
 
     recorded: list[Path] = []
+    rig_data: list[Path] = []
     for folder in (data, *extra_data):
         try:
             manifest = load_manifest(folder)
@@ -104,6 +139,8 @@ def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: i
             raise bad_input(f"--data: {exc}") from None
         if manifest.get("variant") == RECORDED_VARIANT:
             recorded.append(folder)
+        elif is_rig_world(manifest):
+            rig_data.append(folder)
     if epochs <= 0 or batch_size < 1 or lr <= 0 or width < 1 or sim_frames < 0:
         raise bad_input("--epochs, --batch-size, --lr and --width must be positive, --sim-frames not negative")
     if not 0.0 < recorded_fraction <= 1.0:
@@ -151,20 +188,22 @@ def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: i
         last = sum(result.losses[-20:]) / max(1, len(result.losses[-20:]))
         console.print(f"{result.steps} steps on {result.device} in {result.wall_s:.1f} s; loss {first:.3f} -> "
                       f"{last:.3f}; wrote {result.out} (sha256 {result.sha256})")
-        if head_frames > 0 and recorded:
+        if head_frames > 0 and (recorded or rig_data):
             from hil.tracking.learned.recorded_head import fit_head_with_recordings
 
             try:
                 with console.status(f"fitting the waveform head on {head_frames} held-out frames and the "
-                                    "recorded frames"):
+                                    "recorded or rig-world frames"):
                     head = fit_head_with_recordings(result.out, recorded, head_frames, hard_frames=head_hard_frames,
-                                                    recorded_match_mm=head_recorded_match_mm)
+                                                    recorded_match_mm=head_recorded_match_mm,
+                                                    rig_data=tuple(rig_data))
             except ValueError as exc:
                 raise bad_input(f"the network is written, without a waveform head: {exc}") from None
             console.print(f"waveform head on {head_frames} held-out frames (+ {head_hard_frames} of the hard "
-                          f"stratum) and {head['recorded_frames']} recorded frames (the tip found in "
-                          f"{head['recorded_frames_with_tip_found']}): {head['waveforms']} waveforms, log loss "
-                          f"{head['log_loss']}; sha256 now {head['sha256']}")
+                          f"stratum), {head['recorded_frames']} recorded frames (the tip found in "
+                          f"{head['recorded_frames_with_tip_found']}) and {head['rig_frames']} rig-world frames "
+                          f"(the tip found in {head['rig_frames_with_tip_found']}): {head['waveforms']} waveforms, "
+                          f"log loss {head['log_loss']}; sha256 now {head['sha256']}")
         elif head_frames > 0:
             try:
                 with console.status(f"fitting the waveform head on {head_frames} held-out frames"):

@@ -200,30 +200,24 @@ def evaluate_rig(names: list[str], rig: Any, n_frames: int = 500, seed: int = 12
                  min_score: float = 0.7, precision: str = "auto", console: Console | None = None) -> dict[str, Any]:
     """Detectors on frames of a simulated rig's own world (`hil evaluate --rig`), one frame at a time.
 
-    The tool tip at random places in the true probe's image plane (lateral +-20 mm, 25-60 mm deep)
-    that lie inside the rig's workspace box; each frame is what the simulated Vantage would send
-    for a pulse with the tip there (every effect of the rig's `sim` section, the frame header's
-    assumed speed). Per detector: the selected tip's rate, how often its score passes the validity
-    threshold, how often it lies within `match_mm` of the holder or of a mirror image rather than
-    the tip, and its error against the geometric tip (the truth a run is scored against).
+    The tool tip at random places in the true probe's image plane (lateral +-20 mm, 25-60 mm
+    deep, `rig_world.draw_tip`) that lie inside the rig's workspace box; each frame is what the
+    simulated Vantage would send for a pulse with the tip there (every effect of the rig's `sim`
+    section, the frame header's assumed speed). Per detector: the selected tip's rate, how often
+    its score passes the validity threshold, how often it lies within `match_mm` of the holder or
+    of a mirror image rather than the tip, and its error against the geometric tip (the truth a
+    run is scored against).
     """
     from drivers.geometry import rotation_from_euler_xyz_deg, rotation_vector_from_rotation
-    from sim_backends.clock import SimClock
-    from sim_backends.robot import SimRobot
-    from sim_backends.world import SimWorld
+    from hil.tracking.learned.rig_world import draw_tip, make_world
 
     if rig.sim is None:
         raise ValueError("--rig: not a simulated rig (no sim section)")
     detectors = _detectors(names, precision)
     rotvec = rotation_vector_from_rotation(rotation_from_euler_xyz_deg(rig.tool_rotation_deg))
-    world = SimWorld(rig.sim, SimRobot(SimClock(), [0.0, 0.0, 0.0], rotvec), seed)
+    world = make_world(rig.sim, rotvec, seed)
     rng = np.random.default_rng([seed, 11])
-    tips: list[tuple[float, float, float]] = []
-    while len(tips) < n_frames:
-        tip = (float(rng.uniform(-20e-3, 20e-3)), 0.0, float(rng.uniform(25e-3, 60e-3)))
-        base_mm = 1e3 * world.probe_in_base.apply(np.asarray(tip))
-        if rig.workspace_box_mm.contains_mm(tuple(float(v) for v in base_mm)):
-            tips.append(tip)
+    tips = [draw_tip(world, rig, rng) for _ in range(n_frames)]
     frames = [world.frame_at(tip, k + 1, (k + 1) * 100_000_000) for k, tip in enumerate(tips)]
     scenes = [world.scene_at(tip, k + 1)[0] for k, tip in enumerate(tips)]
     spec = SelectionSpec()

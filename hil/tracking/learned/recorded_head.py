@@ -12,6 +12,11 @@ The recorded frames label only the tip. A waveform within `recorded_match_mm` of
 frame is "not the source" (a partial label: the loss is -log(P(artifact) + P(nothing))), because
 nothing says whether it is a reflection or a weak absorber such as the holder. Simulated frames
 are labelled as `waveforms.fit_head` labels them (their hard stratum weighted to its share).
+
+Frames of a rig's simulated world (`hil dataset --rig`) are labelled in full: a waveform within
+`recorded_match_mm` of the tip's label is the source (the bench's tip is lit along its last
+millimetres, so its apex may lie that far from the geometric tip), else one within `match_mm` of
+an artifact's label (the holder, a mirror image, a reflection) is an artifact, else nothing.
 """
 
 from __future__ import annotations
@@ -69,17 +74,21 @@ def _loss(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> t
 def fit_head_with_recordings(weights: Path, recorded: list[Path], n_frames: int = 8000, hard_frames: int = 0,
                              seed: int = 777, match_mm: float = 2.0, recorded_match_mm: float = 3.0,
                              hidden: int = 16, steps: int = 1500, n_members: int = 5,
-                             recorded_weight: float = 1.0) -> dict[str, Any]:
-    """Fit the head on `n_frames` (+ `hard_frames`) Table I frames and every frame of the `recorded`
-    datasets; store it in `weights` and rewrite its `.sha256`. `recorded_weight`: each recorded
-    waveform's weight against a simulated one's."""
+                             recorded_weight: float = 1.0, rig_data: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """Fit the head on `n_frames` (+ `hard_frames`) Table I frames, every frame of the `recorded`
+    datasets and of the rig-world datasets `rig_data`; store it in `weights` and rewrite its
+    `.sha256`. `recorded_weight`: each recorded or rig-world waveform's weight against a Table I one's."""
     from hil.checksums import sha256_file
     from hil.tracking.learned.dataset import render_shard, scene_labels
     from hil.tracking.learned.detector import LearnedDetector
+    from hil.tracking.learned.rig_dataset import is_rig_world
     from sim_backends.acoustics import ProbeGeometry, Scene
 
     for folder in recorded:
         load_manifest(folder)            # a missing or wrong dataset fails before minutes of work
+    for folder in rig_data:
+        if not is_rig_world(load_manifest(folder)):
+            raise ValueError(f"{folder}: not a rig-world dataset (write one with `hil dataset --rig`)")
 
     def in_stratum(scene: Scene) -> bool:
         return hard_pair([(cls, x, z, amp) for cls, x, z, amp, _ in scene_labels(scene)])
@@ -121,6 +130,22 @@ def fit_head_with_recordings(weights: Path, recorded: list[Path], n_frames: int 
                 xs.append(waveform_features(frame, waves))
                 ys.extend(targets)
                 kinds.extend(["recorded"] * len(waves))
+    n_rig = 0
+    rig_found = 0
+    for folder in rig_data:
+        for shard in iter_shards(folder):
+            for f in range(shard.n_frames):
+                frame = _frame(shard, f)
+                out, peaks = det.network(frame)
+                waves = locate_waveforms(frame, peaks, out, det.config)
+                labels = _labels_at_header_speed(shard, f, frame)
+                targets = [0 if _near(w, labels, 0, recorded_match_mm * 1e-3)
+                           else 1 if _near(w, labels, 1, match_mm * 1e-3) else 2 for w in waves]
+                rig_found += int(0 in targets)
+                n_rig += 1
+                xs.append(waveform_features(frame, waves))
+                ys.extend(targets)
+                kinds.extend(["recorded"] * len(waves))
     stratum_weight = natural_in_stratum / (natural_in_stratum + hard_frames) if hard_frames > 0 else 1.0
     weight_of = {"natural": 1.0, "hard": stratum_weight, "recorded": recorded_weight}
     ws = [weight_of[kind] for kind in kinds]
@@ -142,7 +167,8 @@ def fit_head_with_recordings(weights: Path, recorded: list[Path], n_frames: int 
              "recorded_datasets": [p.name for p in recorded],
              "recorded_frames": n_recorded, "recorded_frames_with_tip_found": recorded_found,
              "recorded_not_source_waveforms": counts[3], "recorded_match_mm": recorded_match_mm,
-             "recorded_weight": recorded_weight}
+             "recorded_weight": recorded_weight, "rig_datasets": [p.name for p in rig_data],
+             "rig_frames": n_rig, "rig_frames_with_tip_found": rig_found}
     payload = torch.load(weights, map_location="cpu", weights_only=True)
     payload.pop("score_calibration", None)
     payload["waveform_head"] = state
@@ -151,5 +177,6 @@ def fit_head_with_recordings(weights: Path, recorded: list[Path], n_frames: int 
     digest = sha256_file(weights)
     weights.with_name(weights.name + ".sha256").write_text(f"{digest}  {weights.name}\n")
     keys = ("frames", "hard_frames", "waveforms", "class_counts", "log_loss", "recorded_frames",
-            "recorded_frames_with_tip_found", "recorded_not_source_waveforms")
+            "recorded_frames_with_tip_found", "recorded_not_source_waveforms", "rig_frames",
+            "rig_frames_with_tip_found")
     return {k: state[k] for k in keys} | {"sha256": digest}

@@ -122,8 +122,10 @@ def _parent_summary(path: Path, payload: dict[str, Any]) -> dict[str, Any]:
     """What a fine-tuned file records of the file it started from."""
     parent = payload.get("training", {}) if isinstance(payload.get("training"), dict) else {}
     keep = ("seed", "epochs", "steps", "frames", "data", "final_loss", "torch", "sha256")
-    return {"file": path.name, "sha256": sha256_of(path), "variant": payload.get("variant"),
-            "training": {k: parent[k] for k in keep if k in parent}}
+    summary = {k: parent[k] for k in keep if k in parent}
+    if isinstance(summary.get("data"), str):
+        summary["data"] = Path(summary["data"]).name        # a folder's name, never a machine's path
+    return {"file": path.name, "sha256": sha256_of(path), "variant": payload.get("variant"), "training": summary}
 
 
 def _is_recorded(manifest: dict[str, object]) -> bool:
@@ -132,9 +134,15 @@ def _is_recorded(manifest: dict[str, object]) -> bool:
     return manifest.get("variant") == RECORDED_VARIANT
 
 
-def _load_pools(tc: TrainConfig) -> tuple[list[Shard], list[Shard], list[dict[str, object]], str]:
-    """(recorded shards, simulated shards, every dataset's manifest, the simulated variant)."""
+def _load_pools(tc: TrainConfig) -> tuple[list[Shard], list[Shard], list[Shard], list[dict[str, object]], str]:
+    """(recorded shards, rig-world shards, other simulated shards, every dataset's manifest, the simulated variant).
+
+    The recorded and the rig-world datasets (`hil dataset --rig`) are the worlds being tuned for:
+    they share the batches' `recorded_fraction`; Table I frames fill the rest."""
+    from hil.tracking.learned.rig_dataset import is_rig_world
+
     recorded: list[Shard] = []
+    rig: list[Shard] = []
     simulated: list[Shard] = []
     manifests: list[dict[str, object]] = []
     variant = ""
@@ -143,6 +151,9 @@ def _load_pools(tc: TrainConfig) -> tuple[list[Shard], list[Shard], list[dict[st
         manifests.append({"folder": folder.name, **manifest})
         if _is_recorded(manifest):
             recorded.extend(iter_shards(folder))
+        elif is_rig_world(manifest):
+            shards, _, _ = _load_frames(folder, tc.max_frames)
+            rig.extend(shards)
         else:
             shards, variant, _ = _load_frames(folder, tc.max_frames)
             simulated.extend(shards)
@@ -154,7 +165,7 @@ def _load_pools(tc: TrainConfig) -> tuple[list[Shard], list[Shard], list[dict[st
         simulated.append(render_shard(ProbeGeometry(), variant, tc.sim_seed, 0, tc.sim_frames))
         manifests.append({"rendered": variant, "seed": tc.sim_seed, "frames": tc.sim_frames,
                           "assumed_sound_speed_m_s": 1540.0})
-    return recorded, simulated, manifests, variant
+    return recorded, rig, simulated, manifests, variant
 
 
 def _weighted_focal_loss(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor,
@@ -281,15 +292,17 @@ def train(tc: TrainConfig, progress: Callable[[int, int, float], None] | None = 
 
     mixed = bool(tc.extra_data) or tc.sim_frames > 0
     if mixed:
-        recorded, simulated, manifests, variant = _load_pools(tc)
-        shards = recorded + simulated
-        n_recorded = sum(s.n_frames for s in recorded)
+        recorded, rig, simulated, manifests, variant = _load_pools(tc)
+        shards = recorded + rig + simulated          # the tuned-for pool (recorded, then rig-world) first
+        n_partial = sum(s.n_frames for s in recorded)
+        n_rig = sum(s.n_frames for s in rig)
+        n_recorded = n_partial + n_rig
         n_frames = n_recorded + sum(s.n_frames for s in simulated)
     else:
         shards, variant, n_frames = _load_frames(tc.data, tc.max_frames)
-        manifests, n_recorded = [], 0
+        manifests, n_recorded, n_partial, n_rig = [], 0, 0, 0
         if _is_recorded(load_manifest(tc.data)):
-            n_recorded, variant = n_frames, ""
+            n_recorded, n_partial, variant = n_frames, n_frames, ""
     if n_frames < tc.batch_size:
         raise ValueError(f"{tc.data}: {n_frames} frames, fewer than one batch of {tc.batch_size}")
     first = shards[0]
@@ -368,7 +381,8 @@ def train(tc: TrainConfig, progress: Callable[[int, int, float], None] | None = 
         x, heat, offs, mask = x.to(device), heat.to(device), offs.to(device), mask.to(device)
         out = model(x)
         if n_recorded or tc.init_weights is not None:
-            is_rec = torch.from_numpy(chunk[mine] < n_recorded).to(device)
+            # recorded frames label only the tip: their artifact heatmap takes no loss
+            is_rec = torch.from_numpy(chunk[mine] < n_partial).to(device)
             weight = torch.stack([torch.ones_like(is_rec, dtype=torch.float32), (~is_rec).float()], dim=1)
             hm, off = _fine_tune_loss(out, heat, offs, mask, weight, world)
         else:
@@ -395,16 +409,17 @@ def train(tc: TrainConfig, progress: Callable[[int, int, float], None] | None = 
         tail = result.losses[-max(1, steps // 20):]
         training: dict[str, Any] = {"seed": tc.seed, "epochs": tc.epochs, "steps": steps, "batch_size": tc.batch_size,
                     "world_size": world, "lr": tc.lr, "crop_samples": tc.crop_samples, "frames": n_frames,
-                    "data": str(tc.data),
+                    "data": tc.data.name,
                     "final_loss": float(np.mean(tail)), "wall_s": round(result.wall_s, 1), "device": str(device),
                     "torch": str(torch.__version__)}
         if parent is not None or mixed or n_recorded:
-            settings = {k: (str(v) if isinstance(v, Path) else [str(p) for p in v] if isinstance(v, tuple) else v)
+            # file names only: a weights file travels, the machine it was trained on does not
+            settings = {k: (v.name if isinstance(v, Path) else [p.name for p in v] if isinstance(v, tuple) else v)
                         for k, v in vars(tc).items()}
             training.update(parent=parent, datasets=manifests or [{"folder": tc.data.name,
                                                                    **load_manifest(tc.data)}],
-                            settings=settings, recorded_frames=n_recorded, simulated_frames=n_simulated,
-                            recorded_per_batch=rec_per_batch)
+                            settings=settings, recorded_frames=n_partial, rig_frames=n_rig,
+                            simulated_frames=n_simulated, recorded_per_batch=rec_per_batch)
         core.eval()
         result.sha256 = write_weights(tc.out, core, cfg, training)
     if distributed:
@@ -434,10 +449,26 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--head-hard-frames", type=int, default=HEAD_HARD_FRAMES,
                    help="more head frames from the hard stratum: a bright reflection near its source")
     p.add_argument("--head-only", action="store_true", help="only (re)fit the waveform head of --out")
+    p.add_argument("--head-data", type=Path, action="append", default=[],
+                   help="with --head-only: a rig-world dataset (hil dataset --rig) whose frames join the head's "
+                        "data; repeat it for more")
+    p.add_argument("--head-match-mm", type=float, default=3.0,
+                   help="a waveform this near the tip's label of a --head-data frame is the source")
     a = p.parse_args(argv)
+    if a.head_data and not a.head_only:
+        p.error("--head-data: only with --head-only (hil train fits the head on its --data's rig-world frames)")
     if a.head_only:
         torch.set_num_threads(max(1, a.threads))
-        print(fit_head(a.out, a.head_frames, hard_frames=a.head_hard_frames))
+        if a.head_data:
+            from hil.tracking.learned.recorded_head import fit_head_with_recordings
+
+            try:
+                print(fit_head_with_recordings(a.out, [], a.head_frames, hard_frames=a.head_hard_frames,
+                                               recorded_match_mm=a.head_match_mm, rig_data=tuple(a.head_data)))
+            except ValueError as exc:
+                p.error(f"--head-data: {exc}")
+        else:
+            print(fit_head(a.out, a.head_frames, hard_frames=a.head_hard_frames))
         return
     if a.data is None:
         p.error("--data is required (unless --head-only)")
