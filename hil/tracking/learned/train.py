@@ -9,9 +9,11 @@ alone writes the weights. Each crop is drawn from the frame's place in the globa
 the rank), so N processes see the frames and crops one process with N times the batch sees.
 
 Fine-tuning (`init_weights`, with recorded datasets among `data` / `extra_data`, `hil dataset
---from-recordings`): each global batch holds `recorded_fraction` recorded frames and the rest
-simulated ones (the simulated datasets given, or `sim_frames` Table I frames rendered from
-`sim_seed`), so that what the model knew is kept; an epoch is one pass over the recorded frames.
+--from-recordings`, or rig-world ones, `hil dataset --rig`): each global batch holds
+`recorded_fraction` frames of those and the rest Table I ones (the other simulated datasets
+given, or `sim_frames` Table I frames rendered from `sim_seed`), so that what the model knew is
+kept; an epoch is one pass over the recorded and rig-world frames. Rig-world frames are labelled
+in full, so both their heatmaps take the loss.
 On recorded frames only the tip is labelled, so their artifact heatmap takes no loss (nothing is
 known of the artifacts there) and their source heatmap is "not the source" outside the tip's target
 Gaussian. A fine-tune keeps the parent's batch-norm statistics (`_keep_batch_norm_statistics`)
