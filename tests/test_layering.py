@@ -24,6 +24,7 @@ PACKAGES = ("drivers", "sim_backends", "calibration", "hil")
 TRACKING_OFFLINE = frozenset({
     "hil.tracking.learned.dataset", "hil.tracking.learned.train", "hil.tracking.learned.evaluate",
     "hil.tracking.learned.commands", "hil.tracking.learned.head_fit", "hil.tracking.learned.recorded_head",
+    "hil.tracking.learned.rig_world", "hil.tracking.learned.rig_dataset",
 })
 
 
