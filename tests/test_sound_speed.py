@@ -205,7 +205,7 @@ def test_a_protocol_speed_out_of_range_exits_2_before_anything_connects(tmp_path
 def test_a_sweep_in_water_under_a_1540_header_is_tracked_at_the_measured_speed(tmp_path):
     """The lateral sweep (two cycles) on the default rig with the medium at 1480 m/s, the header at 1540.
 
-    Claimed for the full sweep on the misaligned water rig (README): rejection 0.67 %, truth MAE
+    Claimed for the full sweep on the misaligned water rig (README): rejection 1.5 %, truth MAE
     0.010 / 0.010 mm, the run's estimate 1480.2 m/s. Margins: one lost tip (about 5 frames of the
     window) on 170 frames, so rejection <= 6 %; truth MAE within 0.01 mm of the claim; the estimate
     within 3 m/s (the issue's bound). At 1540 the tips would sit 1.6 mm deep at 40 mm.

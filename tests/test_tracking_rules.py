@@ -119,7 +119,7 @@ def test_on_the_learned_path_the_brighter_source_is_the_tip_though_the_fainter_s
     detector = make_detector(tracking.detector, precision=tracking.precision)
     g = ProbeGeometry()
     bright = Sphere(-4e-3, 45e-3, 1.5e-3, amplitude=1.0)
-    faint = Sphere(8e-3, 35e-3, 2.0e-3, amplitude=0.5)
+    faint = Sphere(6e-3, 35e-3, 2.0e-3, amplitude=0.5)
     samples = render_frame(g, [bright, faint], 1540.0, -2.0, np.random.default_rng(0))
     frame = ChannelFrame(samples, g.fs_hz, 1540.0, g.pitch_m, 0.0, 7, 7, 0)
 
