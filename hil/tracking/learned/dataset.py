@@ -36,7 +36,7 @@ import math
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -163,12 +163,7 @@ def render_shard(geometry: ProbeGeometry, variant: str, seed: int, index: int, n
         sound_speed_m_s=np.array([s.sound_speed_m_s for s in scenes], dtype=np.float64),
         t0_s=np.array([s.t0_s for s in scenes], dtype=np.float64),
         snr_db=np.array([np.nan if s.snr_db is None else s.snr_db for s in scenes], dtype=np.float64),
-        label_frame=table[:, 0].astype(np.int32),
-        label_class=table[:, 1].astype(np.int8),
-        label_lateral_m=table[:, 2].copy(),
-        label_axial_m=table[:, 3].copy(),
-        label_amplitude=table[:, 4].copy(),
-        label_diameter_m=table[:, 5].copy(),
+        **label_columns(table),
         assumed_sound_speed_m_s=np.full(len(scenes), assumed_sound_speed_m_s, dtype=np.float64),
     )
 
@@ -223,6 +218,30 @@ def iter_shards(folder: Path) -> Iterator[Shard]:
         yield load_shard(folder / str(name))
 
 
+def label_columns(table: npt.NDArray[np.float64]) -> dict[str, Any]:
+    """A shard's label fields from a (labels, 6) table: frame, class, lateral, axial, amplitude, diameter."""
+    return {"label_frame": table[:, 0].astype(np.int32), "label_class": table[:, 1].astype(np.int8),
+            "label_lateral_m": table[:, 2].copy(), "label_axial_m": table[:, 3].copy(),
+            "label_amplitude": table[:, 4].copy(), "label_diameter_m": table[:, 5].copy()}
+
+
+def write_shards(out: Path, n_frames: int, shard_frames: int, render: Callable[[int, int], Shard],
+                 progress: Callable[[int], None] | None = None) -> list[str]:
+    """`render(index, count)` for each shard of `n_frames`, saved into `out` (created); the shard files' names."""
+    out.mkdir(parents=True, exist_ok=True)
+    names: list[str] = []
+    done = 0
+    for index in range(math.ceil(n_frames / shard_frames)):
+        count = min(shard_frames, n_frames - done)
+        name = f"shard-{index:05d}.npz"
+        save_shard(out / name, render(index, count))
+        names.append(name)
+        done += count
+        if progress is not None:
+            progress(done)
+    return names
+
+
 def write_dataset(
     out: Path,
     n_frames: int,
@@ -239,19 +258,8 @@ def write_dataset(
     if n_frames < 1 or shard_frames < 1:
         raise ValueError("frames and shard size must be positive")
     geometry = geometry or ProbeGeometry()
-    out.mkdir(parents=True, exist_ok=True)
-    names: list[str] = []
-    done = 0
-    for index in range(math.ceil(n_frames / shard_frames)):
-        count = min(shard_frames, n_frames - done)
-        shard = render_shard(geometry, variant, seed, index, count,
-                             assumed_sound_speed_m_s=assumed_sound_speed_m_s)
-        name = f"shard-{index:05d}.npz"
-        save_shard(out / name, shard)
-        names.append(name)
-        done += count
-        if progress is not None:
-            progress(done)
+    names = write_shards(out, n_frames, shard_frames, lambda index, count: render_shard(
+        geometry, variant, seed, index, count, assumed_sound_speed_m_s=assumed_sound_speed_m_s), progress)
     manifest: dict[str, object] = {
         "format": FORMAT,
         "variant": variant,

@@ -22,6 +22,7 @@ an artifact's label (the holder, a mirror image, a reflection) is an artifact, e
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -115,37 +116,31 @@ def fit_head_with_recordings(weights: Path, recorded: list[Path], n_frames: int 
             ys.extend(0 if _near(w, labels, 0, match_mm * 1e-3) else 1 if _near(w, labels, 1, match_mm * 1e-3)
                       else 2 for w in waves)
             kinds.extend(["hard" if hard else "natural"] * len(waves))
-    n_recorded = 0
-    recorded_found = 0
-    for folder in recorded:
-        for shard in iter_shards(folder):
-            for f in range(shard.n_frames):
-                frame = _frame(shard, f)
-                out, peaks = det.network(frame)
-                waves = locate_waveforms(frame, peaks, out, det.config)
-                labels = _labels_at_header_speed(shard, f, frame)
-                targets = [0 if _near(w, labels, 0, recorded_match_mm * 1e-3) else NOT_SOURCE for w in waves]
-                recorded_found += int(0 in targets)
-                n_recorded += 1
-                xs.append(waveform_features(frame, waves))
-                ys.extend(targets)
-                kinds.extend(["recorded"] * len(waves))
-    n_rig = 0
-    rig_found = 0
-    for folder in rig_data:
-        for shard in iter_shards(folder):
-            for f in range(shard.n_frames):
-                frame = _frame(shard, f)
-                out, peaks = det.network(frame)
-                waves = locate_waveforms(frame, peaks, out, det.config)
-                labels = _labels_at_header_speed(shard, f, frame)
-                targets = [0 if _near(w, labels, 0, recorded_match_mm * 1e-3)
-                           else 1 if _near(w, labels, 1, match_mm * 1e-3) else 2 for w in waves]
-                rig_found += int(0 in targets)
-                n_rig += 1
-                xs.append(waveform_features(frame, waves))
-                ys.extend(targets)
-                kinds.extend(["recorded"] * len(waves))
+    def add_labelled(folders: list[Path] | tuple[Path, ...],
+                     target: Callable[[Any, list[tuple[int, float, float]]], int]) -> tuple[int, int]:
+        """Every frame of `folders`, each waveform labelled `target(waveform, labels)`: (frames, with the tip)."""
+        n = found = 0
+        for folder in folders:
+            for shard in iter_shards(folder):
+                for f in range(shard.n_frames):
+                    frame = _frame(shard, f)
+                    out, peaks = det.network(frame)
+                    waves = locate_waveforms(frame, peaks, out, det.config)
+                    labels = _labels_at_header_speed(shard, f, frame)
+                    targets = [target(w, labels) for w in waves]
+                    found += int(0 in targets)
+                    n += 1
+                    xs.append(waveform_features(frame, waves))
+                    ys.extend(targets)
+                    kinds.extend(["recorded"] * len(waves))
+        return n, found
+
+    # recorded frames label only the tip; rig-world frames label every absorber
+    n_recorded, recorded_found = add_labelled(
+        recorded, lambda w, labels: 0 if _near(w, labels, 0, recorded_match_mm * 1e-3) else NOT_SOURCE)
+    n_rig, rig_found = add_labelled(
+        rig_data, lambda w, labels: (0 if _near(w, labels, 0, recorded_match_mm * 1e-3)
+                                     else 1 if _near(w, labels, 1, match_mm * 1e-3) else 2))
     stratum_weight = natural_in_stratum / (natural_in_stratum + hard_frames) if hard_frames > 0 else 1.0
     weight_of = {"natural": 1.0, "hard": stratum_weight, "recorded": recorded_weight}
     ws = [weight_of[kind] for kind in kinds]

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from hil.tracking.learned.dataset import CLASS_ARTIFACT, CLASS_SOURCE, FORMAT, Shard, save_shard
+from hil.tracking.learned.dataset import CLASS_ARTIFACT, CLASS_SOURCE, FORMAT, Shard, label_columns, write_shards
 from hil.tracking.learned.rig_world import TIP_AXIAL_M, TIP_LATERAL_M, draw_tip, make_world
 from sim_backends.acoustics import ProbeGeometry, ReflectionArtifact, Sphere, path_sound_speed_m_s
 from sim_backends.settings import ReflectorSpec, SimSettings
@@ -174,12 +174,7 @@ def render_rig_shard(rig: Any, seed: int, index: int, n_frames: int, jitter: Rig
         sound_speed_m_s=np.asarray(speeds, dtype=np.float64),
         t0_s=np.zeros(n_frames),
         snr_db=np.asarray(snrs, dtype=np.float64),
-        label_frame=table[:, 0].astype(np.int32),
-        label_class=table[:, 1].astype(np.int8),
-        label_lateral_m=table[:, 2].copy(),
-        label_axial_m=table[:, 3].copy(),
-        label_amplitude=table[:, 4].copy(),
-        label_diameter_m=table[:, 5].copy(),
+        **label_columns(table),
         assumed_sound_speed_m_s=np.asarray(headers, dtype=np.float64),
     )
 
@@ -192,18 +187,8 @@ def write_rig_dataset(rig: Any, rig_file_name: str, out: Path, n_frames: int, se
         raise ValueError("not a simulated rig (no sim section)")
     if n_frames < 1 or shard_frames < 1:
         raise ValueError("frames and shard size must be positive")
-    out.mkdir(parents=True, exist_ok=True)
-    names: list[str] = []
-    done = 0
-    for index in range(math.ceil(n_frames / shard_frames)):
-        count = min(shard_frames, n_frames - done)
-        shard = render_rig_shard(rig, seed, index, count, jitter)
-        name = f"shard-{index:05d}.npz"
-        save_shard(out / name, shard)
-        names.append(name)
-        done += count
-        if progress is not None:
-            progress(done)
+    names = write_shards(out, n_frames, shard_frames,
+                         lambda index, count: render_rig_shard(rig, seed, index, count, jitter), progress)
     manifest: dict[str, object] = {
         "format": FORMAT,
         "variant": "amplitude_aware",        # sources and artifacts labelled whatever their amplitude
