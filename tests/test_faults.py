@@ -6,10 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-import yaml
+from conftest import run_sim_sweep
 from typer.testing import CliRunner
-
-from hil.cli import app
 
 ROOT = Path(__file__).resolve().parents[1]
 cli = CliRunner()
@@ -17,21 +15,6 @@ cli = CliRunner()
 
 def _stamp(header) -> int:
     return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
-
-
-def run_with_faults(tmp_path: Path, faults: list[dict], cycles: int = 1, length_mm: float = 18.0,
-                    watchdog: dict | None = None):
-    protocol = yaml.safe_load((ROOT / "protocols" / "lateral_sweep.yaml").read_text())
-    protocol["sweep"].update(cycles=cycles, length_mm=length_mm)
-    protocol["watchdog"].update(watchdog or {})
-    rig = yaml.safe_load((ROOT / "protocols" / "sim_rig.yaml").read_text())
-    rig["sim"]["faults"] = faults
-    (tmp_path / "p.yaml").write_text(yaml.safe_dump(protocol))
-    (tmp_path / "rig.yaml").write_text(yaml.safe_dump(rig))
-    out = tmp_path / "out"
-    result = cli.invoke(app, ["run", str(tmp_path / "p.yaml"), "--rig", str(tmp_path / "rig.yaml"),
-                              "--out", str(out), "--quiet"])
-    return result, out / "recording.mcap"
 
 
 def events(rec) -> list:
@@ -67,7 +50,7 @@ def assert_safe_abort(result, rec, cause_part: str) -> None:
          "scanner_disconnect_long"],
 )
 def test_fault_aborts_safely(tmp_path, read_mcap, fault, cause):
-    result, mcap = run_with_faults(tmp_path, [fault])
+    result, mcap = run_sim_sweep(tmp_path, [fault])
     rec = read_mcap(mcap)
     assert_safe_abort(result, rec, cause)
     # the abort came soon after the fault (within the watchdogs), not at the end of the sweep
@@ -78,12 +61,12 @@ def test_fault_aborts_safely(tmp_path, read_mcap, fault, cause):
 
 def test_dropped_frames_over_the_limit_abort(tmp_path, read_mcap):
     drops = [{"kind": "frame_drop", "at_s": 0.5 + 0.8 * i, "count": 7} for i in range(5)]  # 35 > 30
-    result, mcap = run_with_faults(tmp_path, drops)
+    result, mcap = run_sim_sweep(tmp_path, drops)
     assert_safe_abort(result, read_mcap(mcap), "35 frames dropped, over the protocol's limit (30)")
 
 
 def test_short_scanner_disconnect_is_ridden_out(tmp_path, read_mcap):
-    result, mcap = run_with_faults(tmp_path, [{"kind": "scanner_disconnect", "at_s": 1.0, "duration_s": 0.5}])
+    result, mcap = run_sim_sweep(tmp_path, [{"kind": "scanner_disconnect", "at_s": 1.0, "duration_s": 0.5}])
     assert result.exit_code == 0, result.output
     rec = read_mcap(mcap)
     codes = [e.code for e in events(rec)]
@@ -96,7 +79,7 @@ def test_short_scanner_disconnect_is_ridden_out(tmp_path, read_mcap):
 
 @pytest.mark.parametrize("corruption", ["bad_magic", "wrong_length", "truncated"])
 def test_corrupt_frame_is_rejected_and_the_stream_resynchronises(tmp_path, read_mcap, corruption):
-    result, mcap = run_with_faults(tmp_path, [{"kind": "scanner_corrupt_frame", "at_s": 1.0,
+    result, mcap = run_sim_sweep(tmp_path, [{"kind": "scanner_corrupt_frame", "at_s": 1.0,
                                                "corruption": corruption}])
     assert result.exit_code == 0, result.output
     rec = read_mcap(mcap)
@@ -105,7 +88,7 @@ def test_corrupt_frame_is_rejected_and_the_stream_resynchronises(tmp_path, read_
 
 
 def test_a_few_dropped_frames_are_counted(tmp_path, read_mcap):
-    result, mcap = run_with_faults(tmp_path, [{"kind": "frame_drop", "at_s": 1.0, "count": 3}])
+    result, mcap = run_sim_sweep(tmp_path, [{"kind": "frame_drop", "at_s": 1.0, "count": 3}])
     assert result.exit_code == 0, result.output
     rec = read_mcap(mcap)
     assert next(e.text for e in events(rec) if e.code == "frames_dropped").startswith("3 frame(s) missing")
@@ -116,8 +99,8 @@ def test_same_faults_same_recording(tmp_path, read_mcap):
     a_dir, b_dir = tmp_path / "a", tmp_path / "b"
     a_dir.mkdir()
     b_dir.mkdir()
-    _, a = run_with_faults(a_dir, fault, length_mm=8.0)
-    _, b = run_with_faults(b_dir, fault, length_mm=8.0)
+    _, a = run_sim_sweep(a_dir, fault, length_mm=8.0)
+    _, b = run_sim_sweep(b_dir, fault, length_mm=8.0)
     ra, rb = read_mcap(a, deserialize=False), read_mcap(b, deserialize=False)
     for topic in ("/scanner/channel_data", "/tracking/tip", "/laser/pulse", "/tf"):
         assert [raw for _, raw, _ in ra[topic]] == [raw for _, raw, _ in rb[topic]], topic
@@ -127,7 +110,7 @@ def test_same_faults_same_recording(tmp_path, read_mcap):
 def test_a_frame_whose_header_speed_is_impossible_is_recorded_not_tracked(tmp_path, read_mcap, speed):
     """A misconfigured sequence's header (NaN, 900 m/s): each such frame is recorded and its tip not
     tracked, with a warning; the run goes on and the frames after it are tracked again."""
-    result, mcap = run_with_faults(tmp_path, [{"kind": "scanner_bad_header", "at_s": 1.0, "count": 3,
+    result, mcap = run_sim_sweep(tmp_path, [{"kind": "scanner_bad_header", "at_s": 1.0, "count": 3,
                                                "sound_speed_m_s": speed}])
     assert result.exit_code == 0, result.output
     rec = read_mcap(mcap)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from conftest import run_sim_sweep
 from typer.testing import CliRunner
 
 from drivers.interfaces import ChannelFrame, DeviceTimeout, LaserPulse
@@ -23,23 +24,6 @@ def _stamp(header) -> int:
     return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
 
 
-def run_sim(tmp_path: Path, faults: list[dict] | None = None, watchdog: dict | None = None,
-            rig_changes: dict | None = None, sim_changes: dict | None = None):
-    protocol = yaml.safe_load((ROOT / "protocols" / "lateral_sweep.yaml").read_text())
-    protocol["sweep"].update(cycles=1, length_mm=18.0)
-    protocol["watchdog"].update(watchdog or {})
-    rig = yaml.safe_load((ROOT / "protocols" / "sim_rig.yaml").read_text())
-    rig["sim"]["faults"] = faults or []
-    rig["sim"].update(sim_changes or {})
-    rig.update(rig_changes or {})
-    (tmp_path / "p.yaml").write_text(yaml.safe_dump(protocol))
-    (tmp_path / "rig.yaml").write_text(yaml.safe_dump(rig))
-    out = tmp_path / "out"
-    result = cli.invoke(app, ["run", str(tmp_path / "p.yaml"), "--rig", str(tmp_path / "rig.yaml"),
-                              "--out", str(out), "--quiet"])
-    return result, out / "recording.mcap"
-
-
 def events(rec, code: str) -> list:
     return [m for _, _, m in rec.get("/events", []) if m.code == code]
 
@@ -50,7 +34,7 @@ def events(rec, code: str) -> list:
 
 
 def test_a_skipped_vantage_callback_is_caught_and_no_frame_gets_the_wrong_pulse(tmp_path, read_mcap):
-    result, mcap = run_sim(tmp_path, [{"kind": "scanner_skip_callback", "at_s": 1.0, "count": 1}],
+    result, mcap = run_sim_sweep(tmp_path, [{"kind": "scanner_skip_callback", "at_s": 1.0, "count": 1}],
                            watchdog={"clock_resync_s": 1.0})
     assert result.exit_code == 0, result.output
     rec = read_mcap(mcap)
@@ -82,7 +66,7 @@ def test_a_skipped_vantage_callback_is_caught_and_no_frame_gets_the_wrong_pulse(
 
 def test_mismatches_over_the_limit_abort(tmp_path, read_mcap):
     skips = [{"kind": "scanner_skip_callback", "at_s": 0.5 + 0.3 * k, "count": 1} for k in range(4)]
-    result, mcap = run_sim(tmp_path, skips, watchdog={"max_pairing_mismatches": 3})
+    result, mcap = run_sim_sweep(tmp_path, skips, watchdog={"max_pairing_mismatches": 3})
     assert result.exit_code == 1, result.output
     rec = read_mcap(mcap)
     assert len(events(rec, "pairing_mismatch")) == 4
@@ -93,7 +77,7 @@ def test_mismatches_over_the_limit_abort(tmp_path, read_mcap):
 
 def test_a_scanner_clock_off_by_more_than_the_tolerance_pairs_nothing(tmp_path, read_mcap):
     # the Vantage host's clock 45 ms behind, no calibrated lag: no box pulse agrees with any frame
-    result, mcap = run_sim(tmp_path, watchdog={"pairing_tolerance_ms": 30, "max_pairing_mismatches": 5},
+    result, mcap = run_sim_sweep(tmp_path, watchdog={"pairing_tolerance_ms": 30, "max_pairing_mismatches": 5},
                            sim_changes={"scanner_lag_ms": 45})
     assert result.exit_code == 1, result.output
     rec = read_mcap(mcap)
@@ -110,7 +94,7 @@ def test_a_scanner_clock_off_by_more_than_the_tolerance_pairs_nothing(tmp_path, 
 ], ids=["shape", "wire_version"])
 def test_run_refuses_an_unexpected_sender_before_anything_moves(tmp_path, read_mcap, rig_changes, sim_changes,
                                                                  message):
-    result, mcap = run_sim(tmp_path, rig_changes=rig_changes, sim_changes=sim_changes)
+    result, mcap = run_sim_sweep(tmp_path, rig_changes=rig_changes, sim_changes=sim_changes)
     assert result.exit_code == 2, result.output
     assert message in " ".join(result.output.split())
     rec = read_mcap(mcap)

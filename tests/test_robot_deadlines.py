@@ -20,7 +20,6 @@ import yaml
 
 from drivers.interfaces import DeviceError, DeviceTimeout
 from drivers.robot.rtde_probe import RTDE_PORT, probe_rtde
-from sim_backends.rtde_controller import SimRTDEController
 
 ROOT = Path(__file__).resolve().parents[1]
 SILENT_HOST, CLOSED_HOST, SIM_HOST = "127.0.0.70", "127.0.0.71", "127.0.0.72"
@@ -89,19 +88,10 @@ def test_probe_reports_a_closed_port_as_absent_at_once() -> None:
     assert time.monotonic() - started < 1.0
 
 
-def test_probe_passes_a_controller_that_speaks_rtde() -> None:
-    ctl = SimRTDEController(SIM_HOST, control_ports=False)
-    try:
-        ctl.start()
-    except OSError as exc:
-        if exc.errno == errno.EADDRNOTAVAIL:
-            pytest.skip(f"cannot bind {SIM_HOST}")
-        raise
-    try:
-        probe_rtde(SIM_HOST, 2.0)
-        assert ctl.connections == 1
-    finally:
-        ctl.stop()
+def test_probe_passes_a_controller_that_speaks_rtde(sim_controllers) -> None:
+    ctl = sim_controllers(SIM_HOST, control_ports=False)
+    probe_rtde(SIM_HOST, 2.0)
+    assert ctl.connections == 1
 
 
 def unreachable_rig(tmp_path: Path, robot_host: str) -> Path:

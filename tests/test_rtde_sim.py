@@ -7,7 +7,6 @@ time is spent there.
 
 from __future__ import annotations
 
-import errno
 import itertools
 import math
 import socket
@@ -88,24 +87,9 @@ def collect(rx: Any, duration_s: float) -> dict[float, list[float]]:
 
 
 @pytest.fixture
-def controller() -> Iterator[Callable[..., SimRTDEController]]:
-    """Makes started controllers on addresses of their own and always stops them."""
-    made: list[SimRTDEController] = []
-
-    def make(n: int, **kwargs: Any) -> SimRTDEController:
-        ctl = SimRTDEController(f"127.0.0.{50 + n}", **kwargs)
-        try:
-            ctl.start()
-        except OSError as exc:
-            if exc.errno == errno.EADDRNOTAVAIL:
-                pytest.skip(f"cannot bind {ctl.host} (only 127.0.0.1 on this OS?)")
-            raise
-        made.append(ctl)
-        return ctl
-
-    yield make
-    for ctl in made:
-        ctl.stop()
+def controller(sim_controllers: Callable[..., SimRTDEController]) -> Callable[..., SimRTDEController]:
+    """Started controllers on addresses of their own (127.0.0.50+n), always stopped."""
+    return lambda n, **kwargs: sim_controllers(f"127.0.0.{50 + n}", **kwargs)
 
 
 @pytest.fixture

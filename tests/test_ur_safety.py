@@ -7,11 +7,10 @@ ur_rtde always uses port 30004, so each controller takes a loopback address of i
 
 from __future__ import annotations
 
-import errno
 import math
 import socket
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -125,23 +124,9 @@ def test_a_run_aborts_on_an_emergency_stop_and_records_its_cause(tmp_path: Path,
 
 
 @pytest.fixture
-def controller() -> Iterator[Callable[..., SimRTDEController]]:
-    made: list[SimRTDEController] = []
-
-    def make(n: int, **kwargs: Any) -> SimRTDEController:
-        ctl = SimRTDEController(f"127.0.0.{80 + n}", **kwargs)
-        try:
-            ctl.start()
-        except OSError as exc:
-            if exc.errno == errno.EADDRNOTAVAIL:
-                pytest.skip(f"cannot bind {ctl.host} (only 127.0.0.1 on this OS?)")
-            raise
-        made.append(ctl)
-        return ctl
-
-    yield make
-    for ctl in made:
-        ctl.stop()
+def controller(sim_controllers: Callable[..., SimRTDEController]) -> Callable[..., SimRTDEController]:
+    """Started controllers on addresses of their own (127.0.0.80+n), always stopped."""
+    return lambda n, **kwargs: sim_controllers(f"127.0.0.{80 + n}", **kwargs)
 
 
 def dashboard(host: str, *commands: str) -> list[str]:
