@@ -80,8 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         for shard in shards:
             half = shard.channel_data.shape[2] * shard.element_pitch_m / 2
             for f in range(shard.n_frames):
-                frame = ChannelFrame(shard.channel_data[f], shard.fs_hz, shard.header_speed_m_s(f),
-                                     shard.element_pitch_m, float(shard.t0_s[f]), f, f, 0)
+                frame = shard.frame(f)
                 t = time.perf_counter()
                 dets = [d for d in run(frame) if d.label == "source"]
                 times.append(time.perf_counter() - t)

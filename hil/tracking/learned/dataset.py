@@ -41,6 +41,7 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
+from drivers.interfaces import ChannelFrame
 from sim_backends.acoustics import (
     Absorber,
     ProbeGeometry,
@@ -132,6 +133,11 @@ class Shard:
         """The speed frame `frame`'s header carries: the scanner's assumption, never the medium's."""
         assert self.assumed_sound_speed_m_s is not None
         return float(self.assumed_sound_speed_m_s[frame])
+
+    def frame(self, f: int) -> ChannelFrame:
+        """Frame `f` as the scanner would send it: its samples, rate, header speed, pitch and t0."""
+        return ChannelFrame(self.channel_data[f], self.fs_hz, self.header_speed_m_s(f), self.element_pitch_m,
+                            float(self.t0_s[f]), f, f, 0)
 
     @property
     def n_frames(self) -> int:

@@ -22,7 +22,6 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from drivers.interfaces import ChannelFrame
 from hil.config import ConfigError, SelectionSpec
 from hil.tracking.detection import Detector
 from hil.tracking.learned.dataset import CLASS_ARTIFACT, CLASS_SOURCE, Shard, iter_shards, load_manifest, render_shard
@@ -93,8 +92,7 @@ def evaluate(names: list[str], data: Path | None = None, n_frames: int = 1000, s
         for shard in shards:
             half_aperture = shard.channel_data.shape[2] * shard.element_pitch_m / 2
             for f in range(shard.n_frames):
-                frame = ChannelFrame(shard.channel_data[f], shard.fs_hz, shard.header_speed_m_s(f),
-                                     shard.element_pitch_m, float(shard.t0_s[f]), f, f, 0)
+                frame = shard.frame(f)
                 t = time.perf_counter()
                 dets = det.detect(frame)
                 times.append(time.perf_counter() - t)

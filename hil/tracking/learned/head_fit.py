@@ -18,7 +18,6 @@ import torch
 from torch import nn
 
 from drivers import probe
-from drivers.interfaces import ChannelFrame
 from hil.checksums import sha256_file
 from hil.tracking.learned.dataset import render_shard, scene_labels
 from hil.tracking.learned.detector import LearnedDetector
@@ -139,8 +138,7 @@ def fit_head(weights: Path, n_frames: int = 8000, seed: int = 777, match_mm: flo
     natural_in_stratum = 0
     for k, shard in enumerate(shards):
         for f in range(shard.n_frames):
-            frame = ChannelFrame(shard.channel_data[f], shard.fs_hz, shard.header_speed_m_s(f),
-                                 shard.element_pitch_m, float(shard.t0_s[f]), f, f, 0)
+            frame = shard.frame(f)
             out, peaks = det.network(frame)
             waves = locate_waveforms(frame, peaks, out, det.config)
             rows = shard.labels_of(f)

@@ -42,11 +42,6 @@ __all__ = ["NOT_SOURCE", "fit_head_with_recordings"]
 NOT_SOURCE = 3          # a partial target: artifact or nothing, unknown which
 
 
-def _frame(shard: Shard, f: int) -> ChannelFrame:
-    return ChannelFrame(shard.channel_data[f], shard.fs_hz, shard.header_speed_m_s(f), shard.element_pitch_m,
-                        float(shard.t0_s[f]), f, f, 0)
-
-
 def _labels_at_header_speed(shard: Shard, f: int, frame: ChannelFrame) -> list[tuple[int, float, float]]:
     """(class, lateral, axial) of frame f's labels, moved to where the header's speed places them."""
     from hil.tracking.sound_speed import place_at_speed
@@ -104,7 +99,7 @@ def fit_head_with_recordings(weights: Path, recorded: list[Path], n_frames: int 
     natural_in_stratum = 0
     for k, shard in enumerate(simulated):
         for f in range(shard.n_frames):
-            frame = _frame(shard, f)
+            frame = shard.frame(f)
             out, peaks = det.network(frame)
             waves = locate_waveforms(frame, peaks, out, det.config)
             labels = _labels_at_header_speed(shard, f, frame)
@@ -123,7 +118,7 @@ def fit_head_with_recordings(weights: Path, recorded: list[Path], n_frames: int 
         for folder in folders:
             for shard in iter_shards(folder):
                 for f in range(shard.n_frames):
-                    frame = _frame(shard, f)
+                    frame = shard.frame(f)
                     out, peaks = det.network(frame)
                     waves = locate_waveforms(frame, peaks, out, det.config)
                     labels = _labels_at_header_speed(shard, f, frame)
