@@ -377,6 +377,7 @@ def train(
                                                   "(weighted to their share)")] = 6000,   # head_fit.HEAD_HARD_FRAMES
     init: Annotated[Path | None, typer.Option(help="fine-tune: start from this weights file's network")] = None,
     width: Annotated[int, typer.Option(help="channels of the network's temporal part (cost goes as width^2)")] = 128,
+    lateral_width: Annotated[int, typer.Option(help="channels of the two convolutions across elements")] = 32,
     sim_data: Annotated[list[Path] | None, typer.Option(help="simulated dataset(s) mixed with recorded --data "
                                                         "(fine-tuning)")] = None,
     sim_frames: Annotated[int, typer.Option(help="also render this many Table I frames to mix in")] = 0,
@@ -393,7 +394,7 @@ def train(
     train_command(data[0], out, seed, epochs, batch_size, lr, max_frames, threads, checkpoint_every, console,
                   _bad_input, head_frames, init, width, head_hard_frames, extra_data=extra, sim_frames=sim_frames,
                   sim_seed=sim_seed, recorded_fraction=recorded_fraction,
-                  head_recorded_match_mm=head_recorded_match_mm)
+                  head_recorded_match_mm=head_recorded_match_mm, lateral_width=lateral_width)
 
 
 @app.command()

@@ -121,7 +121,8 @@ def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: i
                   max_frames: int | None, threads: int, checkpoint_every: int, console: Console,
                   bad_input: BadInput, head_frames: int = 0, init: Path | None = None, width: int = 128,
                   head_hard_frames: int = 0, extra_data: tuple[Path, ...] = (), sim_frames: int = 0,
-                  sim_seed: int = 2, recorded_fraction: float = 0.5, head_recorded_match_mm: float = 3.0) -> None:
+                  sim_seed: int = 2, recorded_fraction: float = 0.5, head_recorded_match_mm: float = 3.0,
+                  lateral_width: int = 32) -> None:
     import os
 
     from hil.tracking.learned.dataset import load_manifest
@@ -141,8 +142,9 @@ def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: i
             recorded.append(folder)
         elif is_rig_world(manifest):
             rig_data.append(folder)
-    if epochs <= 0 or batch_size < 1 or lr <= 0 or width < 1 or sim_frames < 0:
-        raise bad_input("--epochs, --batch-size, --lr and --width must be positive, --sim-frames not negative")
+    if epochs <= 0 or batch_size < 1 or lr <= 0 or width < 1 or lateral_width < 1 or sim_frames < 0:
+        raise bad_input("--epochs, --batch-size, --lr, --width and --lateral-width must be positive, --sim-frames "
+                        "not negative")
     if not 0.0 < recorded_fraction <= 1.0:
         raise bad_input(f"--recorded-fraction: {recorded_fraction} is not in (0, 1]")
     if init is not None:
@@ -161,7 +163,8 @@ def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: i
         raise bad_input(f"--data {recorded[0]}: recorded frames fine-tune a model: give --init MODEL (a shipped "
                         "model's file or one hil train wrote)")
     tc = TrainConfig(data, out, seed, epochs, batch_size, lr, max_frames=max_frames, threads=threads,
-                     checkpoint_every=checkpoint_every, init_weights=init, width=width, extra_data=extra_data,
+                     checkpoint_every=checkpoint_every, init_weights=init, width=width, lateral_width=lateral_width,
+                     extra_data=extra_data,
                      recorded_fraction=recorded_fraction, sim_frames=sim_frames, sim_seed=sim_seed)
     if os.environ.get("RANK", "0") != "0":        # another torchrun process: rank 0 reports and writes
         try:

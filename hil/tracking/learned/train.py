@@ -71,6 +71,7 @@ class TrainConfig:
     crop_samples: int | None = 512    # train on time crops holding the labels (half the cost); None: whole
     init_weights: Path | None = None  # fine-tune: start from this weights file's network
     width: int = 128                  # `ModelConfig.head_width`, the temporal part: its cost goes as width^2
+    lateral_width: int = 32           # `ModelConfig.widths`, both convolutions across elements
     extra_data: tuple[Path, ...] = ()  # more datasets (`hil train --data` repeated): recorded or simulated
     recorded_fraction: float = 0.5    # with recorded and simulated frames: the recorded share of each batch
     sim_frames: int = 0               # also render this many Table I frames as simulated training frames
@@ -325,7 +326,8 @@ def train(tc: TrainConfig, progress: Callable[[int, int, float], None] | None = 
     else:
         variant = variant or "amplitude_aware"
         cfg = ModelConfig(n_channels=first.channel_data.shape[2], n_samples=first.channel_data.shape[1],
-                          fs_hz=first.fs_hz, pitch_m=first.element_pitch_m, variant=variant, head_width=tc.width)
+                          fs_hz=first.fs_hz, pitch_m=first.element_pitch_m, variant=variant, head_width=tc.width,
+                          widths=(tc.lateral_width, tc.lateral_width))
     offsets = np.cumsum([0] + [s.n_frames for s in shards])
     net = PANet(cfg)
     if tc.init_weights is not None:
@@ -445,6 +447,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--init", type=Path, default=None, help="fine-tune from this weights file")
     p.add_argument("--width", type=int, default=128, help="channels of the network's temporal part")
+    p.add_argument("--lateral-width", type=int, default=32, help="channels of the convolutions across elements")
     from hil.tracking.learned.head_fit import HEAD_HARD_FRAMES, fit_head
 
     p.add_argument("--head-frames", type=int, default=8000, help="held-out frames for the waveform head (0: none)")
@@ -475,7 +478,8 @@ def main(argv: list[str] | None = None) -> None:
     if a.data is None:
         p.error("--data is required (unless --head-only)")
     res = train(TrainConfig(a.data, a.out, a.seed, a.epochs, a.batch_size, a.lr, max_frames=a.max_frames,
-                            threads=a.threads, init_weights=a.init, width=a.width),
+                            threads=a.threads, init_weights=a.init, width=a.width,
+                            lateral_width=a.lateral_width),
                 progress=lambda s, n, v: print(f"step {s}/{n} loss {v:.4f}") if s % 50 == 0 or s == n else None)
     if res is not None:
         print(f"wrote {res.out} sha256 {res.sha256} in {res.wall_s:.1f} s")
