@@ -26,6 +26,7 @@ import scipy.fft
 from drivers import probe
 from drivers.interfaces import ChannelFrame
 from hil.tracking.amplitude import DEFAULT_CENTRE_FREQUENCY_HZ
+from hil.tracking.delay_kernel import PHASE_TABLE, delayed_baseband
 
 __all__ = [
     "MATCHED_FRACTIONAL_BANDWIDTH",
@@ -33,7 +34,6 @@ __all__ = [
     "ApexSearch",
     "Band",
     "CoherentPatch",
-    "aligned_waveform",
     "arc_search",
     "baseband",
     "beamform_points",
@@ -45,13 +45,11 @@ __all__ = [
     "patch",
     "refine_apex",
     "reflection_coherence",
+    "turns_per_sample",
     "without_waveform",
 ]
 
 MATCHED_FRACTIONAL_BANDWIDTH = probe.P4_2V.fractional_bandwidth   # -6 dB, of the matched band-pass before demodulation
-_PHASE_TABLE_SIZE = 4096            # carrier phase lookup: 0.09 degree steps
-_PHASE = np.exp(1j * (2 * np.pi * np.arange(_PHASE_TABLE_SIZE) / _PHASE_TABLE_SIZE)).astype(np.complex64)
-_PHASE.setflags(write=False)
 
 
 @dataclass(frozen=True)
@@ -74,6 +72,11 @@ def matched_band(n_samples: int, fs_hz: float, centre_frequency_hz: float, fract
     w = weights.astype(np.complex64)
     w.setflags(write=False)
     return Band(w, carrier_bin, n_samples)
+
+
+def turns_per_sample(band: Band) -> float:
+    """`PHASE_TABLE` steps the carrier turns through in one sample: the phase of a delay is its entry."""
+    return band.carrier_bin / band.n_samples * len(PHASE_TABLE)
 
 
 def baseband(frame: ChannelFrame, band: Band) -> npt.NDArray[np.complex64]:
@@ -124,27 +127,9 @@ _element_lateral_m = element_lateral_m
 def _delayed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band,
              s: npt.NDArray[np.float32], carrier: bool = True, element_step: int = 1) -> npt.NDArray[np.complex64]:
     """Per element, the baseband at delay `s` (samples, last axis = element), carrier restored."""
-    n_s, n_ch = frame.n_samples, frame.n_channels
-    i0 = s.astype(np.int32)                                                   # floor where s >= 0
-    frac = s - i0.astype(np.float32)                                          # exact, and keeps b *= frac in float32
-    if not (float(s.min()) >= 0.0 and int(i0.max()) < n_s - 1):              # (two reductions: cheaper)
-        i0[(s < 0) | (i0 >= n_s - 1)] = n_s                                   # the zero rows
-    idx = i0 * n_ch
-    idx += np.arange(0, n_ch, element_step, dtype=np.int32)
-    flat = iq.reshape(-1)
-    a: npt.NDArray[np.complex64] = np.take(flat, idx)
-    idx += n_ch
-    b = np.take(flat, idx)
-    b -= a
-    b *= frac
-    a += b                                                                    # baseband at s
-    if not carrier:
-        return a
-    turns = s * np.float32(band.carrier_bin / n_s * _PHASE_TABLE_SIZE)
-    k = turns.astype(np.int32)                                                # < 2^31 for any frame
-    k &= _PHASE_TABLE_SIZE - 1
-    a *= np.take(_PHASE, k)                                                   # carrier back
-    return a
+    if iq.shape != (frame.n_samples + 2, frame.n_channels):
+        raise ValueError(f"baseband of shape {iq.shape} is not the frame's ({frame.n_samples} + 2, {frame.n_channels})")
+    return delayed_baseband(iq, s, element_step, PHASE_TABLE, turns_per_sample(band), carrier)
 
 
 def _delays(frame: ChannelFrame, sq_distance: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
@@ -334,25 +319,6 @@ def refine_apex(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, 
         if tried[-1].coherence >= cfg.retry_below_coherence:
             break
     return max(tried, key=lambda a: a.coherence)
-
-
-def aligned_waveform(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band,
-                     arrival_s: npt.NDArray[np.float64], half_window: int
-                     ) -> tuple[npt.NDArray[np.complex128], float]:
-    """Each element's signal along an arrival curve, compared with their sum; and the sum's own delay.
-
-    Returns, per element, sum over the window of conj(stack) x element (complex: its phase at the
-    carrier is minus that element's delay against the stack), and the delay (s) of the stack's
-    envelope centroid against the curve: the part of the delays common to every element.
-    """
-    tau = np.arange(-half_window, half_window + 1, dtype=np.float64)
-    centre = arrival_s * frame.fs_hz - frame.t0_s * frame.fs_hz
-    aligned = _delayed(iq, frame, band, (centre[None, :] + tau[:, None]).astype(np.float32)).astype(np.complex128)
-    stack = aligned.sum(axis=1)
-    power = np.square(np.abs(stack))
-    total = float(power.sum())
-    common_s = float(power @ tau) / total / frame.fs_hz if total > 0 else 0.0
-    return stack.conj() @ aligned, common_s
 
 
 REFLECTION_SHIFTS_M = (0.0, 1e-3, 2e-3, 4e-3, 7e-3, 11e-3, 15e-3)

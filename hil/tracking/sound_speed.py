@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import Any
 
+import numba
 import numpy as np
 import numpy.typing as npt
 
@@ -32,12 +34,13 @@ from hil.tracking.amplitude import DEFAULT_CENTRE_FREQUENCY_HZ
 from hil.tracking.coherent import (
     MATCHED_FRACTIONAL_BANDWIDTH,
     Band,
-    aligned_waveform,
     baseband,
     element_lateral_m,
     fine_apex,
     matched_band,
+    turns_per_sample,
 )
+from hil.tracking.delay_kernel import PHASE_TABLE, delayed_loop
 from hil.tracking.detection import Detection
 
 __all__ = ["SPEED_FIT", "SPEED_RANGE_M_S", "SpeedFit", "SpeedFitSettings", "fit_speed", "place_at_speed",
@@ -89,73 +92,171 @@ def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, la
     None when the arrival times do not determine a speed in `SPEED_RANGE_M_S` (too few elements
     reached, or times that scatter about every parabola).
     """
+    if iq.shape != (frame.n_samples + 2, frame.n_channels):
+        raise ValueError(f"baseband of shape {iq.shape} is not the frame's ({frame.n_samples} + 2, {frame.n_channels})")
     xe = element_lateral_m(frame).astype(np.float64)
     fc = band.carrier_bin * frame.fs_hz / band.n_samples
-    x, z, c = lateral_m, max(axial_m, 1e-3), frame.sound_speed_m_s
     half = max(2, math.ceil(settings.half_window_s * frame.fs_hz))
     # t^2 = a x_i^2 + b x_i + k, solved on scaled units (x in half-apertures, t in microseconds):
     # in metres and seconds the normal equations' condition number is near float64's limit
     length_m = max(float(np.abs(xe).max()), 1e-6)
-    u = xe / length_m
-    design = np.stack([u * u, u, np.ones_like(u)], axis=1)
-    for _ in range(settings.iterations):
-        arrival_s = np.hypot(x - xe, z) / c
-        g, common_s = aligned_waveform(iq, frame, band, arrival_s, half)
-        energy = np.abs(g)
-        if float(energy.max()) <= 0.0:
-            return None
-        w = energy ** 2
-        w /= float(w.max())
-        residual_s = common_s - np.angle(g) / (2 * math.pi * fc)        # measured minus modelled
-        w *= _robust_weights(residual_s, w, settings.tukey_c)
-        measured_us = 1e6 * (arrival_s + residual_s)
-        # weighted least squares in t^2: an error dt in a time is 2 t dt in its square
-        wt = w / np.maximum(4.0 * measured_us**2, 1e-30)
-        normal = design.T @ (design * wt[:, None])
-        try:
-            a_u, b_u, k_u = np.linalg.solve(normal, design.T @ (wt * measured_us**2))
-        except np.linalg.LinAlgError:
-            return None
-        a, b, k = 1e-12 * a_u / length_m**2, 1e-12 * b_u / length_m, 1e-12 * k_u    # back to s^2/m^2, s^2/m, s^2
-        if not a > 0:
-            return None
-        x = -b / (2.0 * a)
-        z2 = k / a - x * x
-        if not z2 > 0:
-            return None
-        z, c = math.sqrt(z2), 1.0 / math.sqrt(a)
-        if not SPEED_RANGE_M_S[0] * 0.9 <= c <= SPEED_RANGE_M_S[1] * 1.1:
-            return None
-    # the times' scatter about the fitted parabola, and from it the variance of a (= slowness^2)
-    fitted_us = np.sqrt(np.maximum(design @ np.array([a_u, b_u, k_u]), 0.0))
-    rms = 1e-6 * math.sqrt(float(w @ (measured_us - fitted_us) ** 2) / max(float(w.sum()), 1e-30))
-    try:
-        var_a_u = float(np.linalg.inv(normal)[0, 0]) * max(1e6 * rms, 1e-4) ** 2
-    except np.linalg.LinAlgError:
+    lo, hi = SPEED_RANGE_M_S
+    ok, x, z, c, a, rms, inv_a_u = _fit_loop(
+        np.ascontiguousarray(iq).reshape(-1), frame.n_samples, frame.n_channels, PHASE_TABLE,
+        np.float32(turns_per_sample(band)), frame.fs_hz, frame.t0_s * frame.fs_hz,
+        fc, xe, length_m, lateral_m, max(axial_m, 1e-3), frame.sound_speed_m_s, half, settings.iterations,
+        settings.tukey_c, 0.9 * lo, 1.1 * hi)
+    if not ok:
         return None
+    # the variance of a (= slowness^2) from the times' scatter about the fitted parabola
+    var_a_u = inv_a_u * max(1e6 * rms, 1e-4) ** 2
     var_slowness = 1e-24 * var_a_u / length_m**4 / (4.0 * a)            # slowness = sqrt(a)
-    if not (SPEED_RANGE_M_S[0] <= c <= SPEED_RANGE_M_S[1]) or var_slowness <= 0 or rms * fc > settings.max_rms_cycles:
+    if not (lo <= c <= hi) or var_slowness <= 0 or rms * fc > settings.max_rms_cycles:
         return None
     return SpeedFit(x, z, c, rms, 1.0 / var_slowness)
 
 
-def _robust_weights(residual_s: npt.NDArray[np.float64], w: npt.NDArray[np.float64],
-                    tukey_c: float) -> npt.NDArray[np.float64]:
+@numba.njit(cache=True, nogil=True)
+def _fit_loop(flat: Any, n_samples: int, n_channels: int, phase: Any, turns_per_sample: Any, fs_hz: float,
+              t0_samples: float, fc_hz: float, xe: Any, length_m: float, x: float, z: float, c: float, half: int,
+              iterations: int, tukey_c: float, c_min: float, c_max: float
+              ) -> tuple[bool, float, float, float, float, float, float]:
+    """`fit_speed`'s readings and parabola fits, compiled: (ok, x, z, c, a (s^2/m^2), rms (s), inv(normal)[0, 0]).
+
+    Why compiled: a reading and its fit are some forty small array operations on 64 elements, and
+    their overheads, not the arithmetic, were most of the fit's time (a fit per detection per frame).
+    """
+    n = xe.shape[0]
+    k_taps = 2 * half + 1
+    u = xe / length_m
+    delays = np.empty((k_taps, n), dtype=np.float32)
+    aligned = np.empty((k_taps, n), dtype=np.complex64)
+    arrival = np.empty(n)
+    residual = np.empty(n)
+    w = np.empty(n)
+    measured = np.empty(n)
+    normal = np.zeros((3, 3))
+    coef = np.zeros(3)
+    a = 0.0
+    for _ in range(iterations):
+        for i in range(n):
+            arrival[i] = math.hypot(x - xe[i], z) / c
+            centre = arrival[i] * fs_hz - t0_samples
+            for k in range(k_taps):
+                delays[k, i] = np.float32(centre + (k - half))
+        delayed_loop(flat, delays, n_samples, n_channels, 1, phase, turns_per_sample, True, aligned)
+        # each element against the stack (the sum over elements): its phase at the carrier is minus
+        # its delay; the stack's envelope centroid is the delay common to every element
+        stack = np.zeros(k_taps, dtype=np.complex128)
+        for k in range(k_taps):
+            for i in range(n):
+                stack[k] += aligned[k, i]
+        power_total = 0.0
+        power_tau = 0.0
+        for k in range(k_taps):
+            pk = stack[k].real ** 2 + stack[k].imag ** 2
+            power_total += pk
+            power_tau += pk * (k - half)
+        common_s = power_tau / power_total / fs_hz if power_total > 0 else 0.0
+        peak = 0.0
+        for i in range(n):
+            g = 0j
+            for k in range(k_taps):
+                g += stack[k].conjugate() * aligned[k, i]
+            w[i] = g.real ** 2 + g.imag ** 2
+            peak = max(peak, w[i])
+            residual[i] = common_s - math.atan2(g.imag, g.real) / (2 * math.pi * fc_hz)
+        if not peak > 0:
+            return False, x, z, c, a, 0.0, 0.0
+        w /= peak                                       # the elements' coherent energy, 0..1
+        w *= _biweight(residual, w, tukey_c)
+        # weighted least squares in t^2 (microseconds): an error dt in a time is 2 t dt in its square
+        normal[:] = 0.0
+        rhs = np.zeros(3)
+        for i in range(n):
+            measured[i] = 1e6 * (arrival[i] + residual[i])
+            wt = w[i] / max(4.0 * measured[i] ** 2, 1e-30)
+            row = (u[i] * u[i], u[i], 1.0)
+            for p in range(3):
+                rhs[p] += row[p] * wt * measured[i] ** 2
+                for q in range(3):
+                    normal[p, q] += row[p] * wt * row[q]
+        solved, coef = _solve3(normal, rhs)
+        if not solved:
+            return False, x, z, c, a, 0.0, 0.0
+        a, b, kk = 1e-12 * coef[0] / length_m**2, 1e-12 * coef[1] / length_m, 1e-12 * coef[2]   # s^2/m^2, s^2/m, s^2
+        if not a > 0:
+            return False, x, z, c, a, 0.0, 0.0
+        x = -b / (2.0 * a)
+        z2 = kk / a - x * x
+        if not z2 > 0:
+            return False, x, z, c, a, 0.0, 0.0
+        z, c = math.sqrt(z2), 1.0 / math.sqrt(a)
+        if not c_min <= c <= c_max:
+            return False, x, z, c, a, 0.0, 0.0
+    # the times' weighted scatter about the fitted parabola
+    spread = 0.0
+    total_w = 0.0
+    for i in range(n):
+        fitted = math.sqrt(max(coef[0] * u[i] * u[i] + coef[1] * u[i] + coef[2], 0.0))
+        spread += w[i] * (measured[i] - fitted) ** 2
+        total_w += w[i]
+    rms = 1e-6 * math.sqrt(spread / max(total_w, 1e-30))
+    solved, first = _solve3(normal, np.array([1.0, 0.0, 0.0]))
+    return solved, x, z, c, a, rms, first[0]
+
+
+@numba.njit(cache=True, nogil=True)
+def _solve3(matrix: Any, rhs: Any) -> tuple[bool, Any]:
+    """A 3 x 3 system by Gaussian elimination with partial pivoting; False where a pivot is zero."""
+    m = matrix.copy()
+    v = rhs.copy()
+    for col in range(3):
+        pivot = col
+        for r in range(col + 1, 3):
+            if abs(m[r, col]) > abs(m[pivot, col]):
+                pivot = r
+        if m[pivot, col] == 0.0:
+            return False, v
+        if pivot != col:
+            for q in range(3):
+                m[col, q], m[pivot, q] = m[pivot, q], m[col, q]
+            v[col], v[pivot] = v[pivot], v[col]
+        for r in range(col + 1, 3):
+            f = m[r, col] / m[col, col]
+            for q in range(col, 3):
+                m[r, q] -= f * m[col, q]
+            v[r] -= f * v[col]
+    for r in range(2, -1, -1):
+        acc = v[r]
+        for q in range(r + 1, 3):
+            acc -= m[r, q] * v[q]
+        v[r] = acc / m[r, r]
+    return True, v
+
+
+@numba.njit(cache=True, nogil=True)
+def _weighted_median(values: Any, w: Any) -> float:
+    order = np.argsort(values)
+    cum = np.cumsum(w[order])
+    return float(values[order[np.searchsorted(cum, cum[-1] / 2)]])
+
+
+@numba.njit(cache=True, nogil=True)
+def _biweight(residual_s: Any, w: Any, tukey_c: float) -> Any:
     """Tukey's biweight on the residuals about their weighted median.
 
     Why: where another waveform (a reflection a few millimetres away) overlaps this one on some
     elements, their phases are those of the mixture; those elements are outliers of the curve,
     and a plain least-squares fit bends towards them.
     """
-    order = np.argsort(residual_s)
-    cum = np.cumsum(w[order])
-    centre = float(residual_s[order][np.searchsorted(cum, cum[-1] / 2)])
-    dev = np.abs(residual_s - centre)
-    order = np.argsort(dev)
-    cum = np.cumsum(w[order])
-    scale = max(1.4826 * float(dev[order][np.searchsorted(cum, cum[-1] / 2)]), 2e-9)
-    u = dev / (tukey_c * scale)
-    out: npt.NDArray[np.float64] = np.where(u < 1.0, np.square(1.0 - np.square(u)), 0.0)
+    dev = np.abs(residual_s - _weighted_median(residual_s, w))
+    scale = max(1.4826 * _weighted_median(dev, w), 2e-9)
+    out = np.zeros_like(residual_s)
+    for i in range(residual_s.shape[0]):
+        v = dev[i] / (tukey_c * scale)
+        if v < 1.0:
+            out[i] = (1.0 - v * v) ** 2
     return out
 
 

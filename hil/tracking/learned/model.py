@@ -33,6 +33,7 @@ nearest x (clipped to the array). Rows are `axial_stride` samples; lateral cells
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass, field
 from typing import get_args
@@ -465,37 +466,41 @@ MASS_WINDOW = (3, 3)        # (rows, lateral cells) summed for a detection's sco
 
 def target_mass(cfg: ModelConfig, window: tuple[int, int] = MASS_WINDOW) -> float:
     """Sum of a target Gaussian over `window` cells around its centre: a perfect peak's evidence."""
-    rows = sum(math.exp(-0.5 * (k / cfg.sigma_rows) ** 2) for k in range(-(window[0] // 2), window[0] // 2 + 1))
-    cols = sum(math.exp(-0.5 * (k / cfg.sigma_cells) ** 2) for k in range(-(window[1] // 2), window[1] // 2 + 1))
+    return _gaussian_mass(cfg.sigma_rows, cfg.sigma_cells, window)
+
+
+@functools.lru_cache(maxsize=8)
+def _gaussian_mass(sigma_rows: float, sigma_cells: float, window: tuple[int, int]) -> float:
+    rows = sum(math.exp(-0.5 * (k / sigma_rows) ** 2) for k in range(-(window[0] // 2), window[0] // 2 + 1))
+    cols = sum(math.exp(-0.5 * (k / sigma_cells) ** 2) for k in range(-(window[1] // 2), window[1] // 2 + 1))
     return rows * cols
 
 
 _NEIGHBOURS = np.array([(di, dj) for di in (-1, 0, 1) for dj in (-1, 0, 1)])    # 3 x 3, centre at 4
 
 
-def _window_heat(logits: npt.NDArray[np.floating], cls: npt.NDArray[np.int64], rows: npt.NDArray[np.int64],
+def _window_heat(logits: npt.NDArray[np.floating], rows: npt.NDArray[np.int64],
                  cols: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
-    """Heat of the 3 x 3 cells around each (class, row, col) of logits (2, R, L): (cells, 9); zero beyond the map.
+    """Heat of both classes in the 3 x 3 cells around each (row, col) of logits (2, R, L): (2, cells, 9);
+    zero beyond the map.
 
     Indices are clipped and masked rather than the map padded: a padded copy of the map per call
-    cost more than the rest of the decode.
+    cost more than the rest of the decode. Both classes in one gather: the local-maximum test needs
+    a candidate's own class, its evidence both.
     """
     n_rows, n_cols = logits.shape[1:]
     r = rows[:, None] + _NEIGHBOURS[None, :, 0]
     c = cols[:, None] + _NEIGHBOURS[None, :, 1]
     inside = (r >= 0) & (r < n_rows) & (c >= 0) & (c < n_cols)
     # np.minimum / np.maximum: np.clip's wrapper cost more than the indexing here
-    values = logits[cls[:, None], np.minimum(np.maximum(r, 0), n_rows - 1),
-                    np.minimum(np.maximum(c, 0), n_cols - 1)].astype(np.float64)
-    heat: npt.NDArray[np.float64] = np.where(inside, 1.0 / (1.0 + np.exp(-values)), 0.0)
+    values = logits[:, np.minimum(np.maximum(r, 0), n_rows - 1), np.minimum(np.maximum(c, 0), n_cols - 1)]
+    heat: npt.NDArray[np.float64] = np.where(inside, 1.0 / (1.0 + np.exp(-values.astype(np.float64))), 0.0)
     return heat
 
 
-def _class_mass(logits: npt.NDArray[np.floating], rows: npt.NDArray[np.int64], cols: npt.NDArray[np.int64],
-                cfg: ModelConfig) -> npt.NDArray[np.float64]:
-    """(2, cells): each class's heat summed over the 3 x 3 cells around (row, col), over a perfect peak's, 0..1."""
-    mass = np.stack([_window_heat(logits, np.full(rows.size, k), rows, cols).sum(axis=1) for k in (0, 1)])
-    clipped: npt.NDArray[np.float64] = np.clip(mass / target_mass(cfg), 0.0, 1.0)
+def _class_mass(window: npt.NDArray[np.float64], cfg: ModelConfig) -> npt.NDArray[np.float64]:
+    """(2, cells): each class's heat in `_window_heat`'s windows, over a perfect peak's, 0..1."""
+    clipped: npt.NDArray[np.float64] = np.clip(window.sum(axis=2) / target_mass(cfg), 0.0, 1.0)
     return clipped
 
 
@@ -536,22 +541,32 @@ def decode(out: torch.Tensor, sound_speed_m_s: float, cfg: ModelConfig, threshol
     if not 0.0 < threshold < 1.0:
         raise ValueError(f"threshold must lie in (0, 1), not {threshold}")
     o = out.detach().numpy()
-    # numpy, and only at the cells above the threshold: a dozen whole-map torch ops cost 2 ms
-    above = np.flatnonzero(o[:2] > math.log(threshold / (1.0 - threshold)))   # 1-D: 5 x faster than argwhere
-    if above.size == 0:
+    n_rows, n_cols = o.shape[1:]
+    # numpy, and only at the cells above the threshold: a dozen whole-map torch ops cost 2 ms. The
+    # comparison runs in the order the network writes its output, (row, channel, lateral cell), where
+    # both heatmaps of a row are one contiguous run (no copy for `InferencePlan`'s output); the
+    # candidates are then put back in (class, row, col) order, which is the order ties are broken in.
+    by_row = np.ascontiguousarray(o.transpose(1, 0, 2)).reshape(n_rows, -1)[:, : 2 * n_cols]
+    hit = np.flatnonzero(by_row > math.log(threshold / (1.0 - threshold)))   # 1-D: 5 x faster than argwhere
+    if hit.size == 0:
         return []
-    cls, cell = np.divmod(above, o.shape[1] * o.shape[2])
-    cand = np.stack([cls, *np.divmod(cell, o.shape[2])], axis=1)               # (class, row, col), C order
-    window = _window_heat(o[:2], cand[:, 0], cand[:, 1], cand[:, 2])
-    keep = window[:, 4] >= window.max(axis=1)                  # 3 x 3 local maxima
-    cand, window = cand[keep], window[keep]
-    if cand.size == 0:
+    row, rest = np.divmod(hit, 2 * n_cols)
+    cls, col = np.divmod(rest, n_cols)
+    order = np.argsort((cls * n_rows + row) * n_cols + col)
+    cls, row, col = cls[order], row[order], col[order]
+    window = _window_heat(o[:2], row, col)                       # (2, candidates, 9)
+    own = window[cls, np.arange(cls.size)]
+    keep = own[:, 4] >= own.max(axis=1)                          # 3 x 3 local maxima of the candidate's class
+    if not keep.any():
         return []
-    scores = np.clip(window.sum(axis=1) / target_mass(cfg), 0.0, 1.0) if score_mode == "mass" else window[:, 4]
+    cells = np.stack([cls[keep], row[keep], col[keep]], axis=1)  # (class, row, col)
+    window, own = window[:, keep], own[keep]
+    mass = target_mass(cfg)
+    scores = np.clip(own.sum(axis=1) / mass, 0.0, 1.0) if score_mode == "mass" else own[:, 4]
     order = np.argsort(-scores, kind="stable")[: 4 * max_detections]
-    cells, values = cand[order], scores[order]
+    cells, values = cells[order], scores[order]
     off = o[2:, cells[:, 1], cells[:, 2]]
-    evidence = _class_mass(o[:2], cells[:, 1], cells[:, 2], cfg)   # (2, candidates): both classes
+    evidence = _class_mass(window[:, order], cfg)                # (2, candidates): both classes
     t = (cells[:, 1] + off[0]) * cfg.axial_stride / cfg.fs_hz
     x = cfg.lateral_range_m[0] + (cells[:, 2] + off[1]) * cfg.lateral_cell_m
     dx = x - _nearest_element(x, cfg)

@@ -1,0 +1,68 @@
+"""The beamformer's inner loop, compiled: each element's baseband at a fractional delay, carrier restored.
+
+Why compiled: every coherent image, arrival-time reading and waveform subtraction of the detectors
+(`coherent.py`) comes down to this loop over (points x elements). In numpy it was a dozen passes
+over the arrays (truncate, fraction, two gathers, the interpolation, the phase lookup and its
+product), each with its own temporary, and a few of those per network peak were a fifth of the
+learned detector's time after its network. One pass in numba does the same float32 arithmetic
+without the temporaries. Compiled once per machine (`cache=True` keeps it beside this module), and
+`nogil`: the baseband of the next frame's placement can run on another thread meanwhile.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numba
+import numpy as np
+import numpy.typing as npt
+
+__all__ = ["PHASE_TABLE", "delayed_baseband", "delayed_loop"]
+
+# one carrier turn in 4096 steps (0.09 degree): the phase of a delay is looked up, not computed
+PHASE_TABLE = np.exp(1j * (2 * np.pi * np.arange(4096) / 4096)).astype(np.complex64)
+PHASE_TABLE.setflags(write=False)
+
+
+@numba.njit(cache=True, nogil=True)
+def delayed_loop(flat: Any, delays: Any, n_samples: int, n_channels: int, element_step: int, phase: Any,
+                 turns_per_sample: Any, carrier: bool, out: Any) -> None:
+    """`out[p, j]`: `flat` (the baseband's rows, raveled) at delay `delays[p, j]` of element j x `element_step`."""
+    mask = phase.shape[0] - 1
+    last = n_samples - 1
+    for p in range(delays.shape[0]):
+        for j in range(delays.shape[1]):
+            s = delays[p, j]
+            if not (s >= 0 and s < last):          # off the recording (or NaN): the baseband's zero rows
+                out[p, j] = 0
+                continue
+            i0 = np.int32(s)
+            frac = s - np.float32(i0)
+            idx = i0 * n_channels + j * element_step
+            a = flat[idx]
+            value = a + (flat[idx + n_channels] - a) * frac
+            if carrier:
+                turn = phase[np.int32(s * turns_per_sample) & mask]
+                # the product as numpy's complex64 loop forms it, with a fused multiply-add per part
+                # (exact in float64, then rounded once): the same bits as the numpy code this replaced
+                vr, vi, tr, ti = value.real, value.imag, turn.real, turn.imag
+                value = np.complex64(complex(np.float32(np.float64(vr) * tr - np.float64(vi * ti)),
+                                             np.float32(np.float64(vr) * ti + np.float64(vi * tr))))
+            out[p, j] = value
+
+
+def delayed_baseband(iq: npt.NDArray[np.complex64], delays_samples: npt.NDArray[np.float32], element_step: int,
+                     phase: npt.NDArray[np.complex64], turns_per_sample: float,
+                     carrier: bool) -> npt.NDArray[np.complex64]:
+    """Per element (the last axis of `delays_samples`, every `element_step`-th of `iq`'s columns), the
+    baseband `iq` (samples + 2 zero rows, channels) linearly interpolated at the delay; times the
+    carrier's phase at that delay from `phase` (a table of one turn) when `carrier`."""
+    n_samples, n_channels = iq.shape[0] - 2, iq.shape[1]
+    shape = delays_samples.shape
+    delays = np.ascontiguousarray(delays_samples, dtype=np.float32).reshape(-1, shape[-1])
+    if shape[-1] * element_step > n_channels or element_step < 1:
+        raise ValueError(f"{shape[-1]} elements every {element_step} do not fit {n_channels} channels")
+    out = np.empty(delays.shape, dtype=np.complex64)
+    delayed_loop(np.ascontiguousarray(iq).reshape(-1), delays, n_samples, n_channels, element_step, phase,
+                  np.float32(turns_per_sample), carrier, out)
+    return out.reshape(shape)
