@@ -67,7 +67,7 @@ class SpeedFitSettings:
     half_window_s: float = 1.2e-6      # each element's samples about its modelled arrival
     max_rms_cycles: float = 0.125      # a fit whose times scatter more than this (carrier cycles) did not lock on
     tukey_c: float = 4.685             # the biweight's cut-off, in robust standard deviations
-    phase_until_s: float = -0.35e-6    # the leading fit: phases read from the window's start to this (about the arrival)
+    phase_until_s: float = -0.35e-6    # the leading fit reads phases from the window's start to this, about the arrival
     switch_sigma: float = 2.0          # the leading fit replaces the whole one when their slownesses differ by this
 
 
