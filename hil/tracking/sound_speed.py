@@ -68,6 +68,7 @@ class SpeedFitSettings:
     max_rms_cycles: float = 0.125      # a fit whose times scatter more than this (carrier cycles) did not lock on
     tukey_c: float = 4.685             # the biweight's cut-off, in robust standard deviations
     phase_until_s: float = -0.35e-6    # the leading fit reads phases from the window's start to this, about the arrival
+    leading_iterations: int = 2        # the leading fit's readings, from the whole fit's curve
     switch_sigma: float = 2.0          # the leading fit replaces the whole one when their slownesses differ by this
 
 
@@ -107,10 +108,13 @@ def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, la
     if iq.shape != (frame.n_samples + 2, frame.n_channels):
         raise ValueError(f"baseband of shape {iq.shape} is not the frame's ({frame.n_samples} + 2, {frame.n_channels})")
     half = max(2, math.ceil(settings.half_window_s * frame.fs_hz))
-    whole = _fit(iq, frame, band, lateral_m, axial_m, settings, half)
-    leading = _fit(iq, frame, band, lateral_m, axial_m, settings,
-                   min(half, max(1 - half, round(settings.phase_until_s * frame.fs_hz))))
-    if whole is None or leading is None:       # no lock on the whole window: none on a part of it
+    whole = _fit(iq, frame, band, (lateral_m, axial_m, frame.sound_speed_m_s), settings, half, settings.iterations)
+    if whole is None:                          # no lock on the whole window: none on a part of it
+        return None
+    # from the whole fit's curve, within a fraction of a cycle of the leading part's: fewer readings
+    leading = _fit(iq, frame, band, (whole.lateral_m, whole.axial_m, whole.speed_m_s), settings,
+                   min(half, max(1 - half, round(settings.phase_until_s * frame.fs_hz))), settings.leading_iterations)
+    if leading is None:
         return whole
     # the two read the same leading samples, so this bound on their difference's spread is generous
     spread = math.sqrt(1.0 / whole.weight + 1.0 / leading.weight)
@@ -119,9 +123,10 @@ def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, la
     return whole
 
 
-def _fit(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, lateral_m: float, axial_m: float,
-         settings: SpeedFitSettings, tail: int) -> SpeedFit | None:
-    """One fit whose elements' phases are read on the window's taps up to `tail` (the whole: `half`)."""
+def _fit(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, start: tuple[float, float, float],
+         settings: SpeedFitSettings, tail: int, iterations: int) -> SpeedFit | None:
+    """One fit from `start` (x, z, c), the elements' phases read on the window's taps up to `tail` (all: `half`)."""
+    lateral_m, axial_m, speed_m_s = start
     xe = element_lateral_m(frame).astype(np.float64)
     fc = band.carrier_bin * frame.fs_hz / band.n_samples
     half = max(2, math.ceil(settings.half_window_s * frame.fs_hz))
@@ -132,7 +137,7 @@ def _fit(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, lateral
     ok, x, z, c, a, rms, inv_a_u = _fit_loop(
         np.ascontiguousarray(iq).reshape(-1), frame.n_samples, frame.n_channels, PHASE_TABLE,
         np.float32(turns_per_sample(band)), frame.fs_hz, frame.t0_s * frame.fs_hz,
-        fc, xe, length_m, lateral_m, max(axial_m, 1e-3), frame.sound_speed_m_s, half, tail, settings.iterations,
+        fc, xe, length_m, lateral_m, max(axial_m, 1e-3), speed_m_s, half, tail, iterations,
         settings.tukey_c, 0.9 * lo, 1.1 * hi)
     if not ok:
         return None
