@@ -23,7 +23,7 @@ from hil.tracking.das import DelayAndSumDetector
 from hil.tracking.detection import Detection
 from hil.tracking.sound_speed import fit_speed, place_at_speed
 from hil.tracking.tracker import Tracker
-from sim_backends.acoustics import ProbeGeometry, ReflectionArtifact, Sphere, render_frame
+from sim_backends.acoustics import ProbeGeometry, Sphere, render_frame
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTOCOL = ROOT / "protocols" / "lateral_sweep.yaml"
@@ -96,30 +96,6 @@ def test_a_shallow_source_far_outside_is_fitted_from_its_placement_at_the_header
     assert fit is not None
     assert abs(fit.speed_m_s - medium) < 1.0
     assert math.hypot(fit.lateral_m - x, fit.axial_m - z) < 0.1e-3
-
-
-@pytest.mark.parametrize(("medium", "lateral_mm", "axial_mm", "reflector_mm"), [
-    (1480.0, -50.0, 60.0, (-47.0, 60.0)), (1600.0, 55.0, 70.0, (55.0, 64.0)), (1600.0, 30.0, 80.0, (27.0, 80.0)),
-])
-def test_a_reflection_overlapping_the_source_does_not_bend_its_speed(medium, lateral_mm, axial_mm, reflector_mm):
-    """A reflection 3-6 mm from its source, at 0.45 of its amplitude, overlaps its trailing part.
-
-    Read on the whole window, its phases bent the fit 47-59 m/s off the medium here (the apex
-    moved by millimetres) with a small rms; the leading part of the window is clear of it (a
-    reflection arrives after its source on every element). The bound is 10 m/s and 1 mm.
-    """
-    x, z = lateral_mm * 1e-3, axial_mm * 1e-3
-    source = Sphere(x, z, 1.5e-3, 1.0)
-    reflection = ReflectionArtifact.from_reflector(source, reflector_mm[0] * 1e-3, reflector_mm[1] * 1e-3, 0.45,
-                                                   source.elevation_m)
-    data = render_frame(GEOMETRY, [source, reflection], medium, None, np.random.default_rng(0))
-    frame = ChannelFrame(data, GEOMETRY.fs_hz, ASSUMED, GEOMETRY.pitch_m, 0.0, 0, 0, 0)
-    band = matched_band(frame.n_samples, frame.fs_hz, 2.7e6, 0.74)
-    x0, z0 = _apex_at_assumed_speed(medium, x, z)
-    fit = fit_speed(baseband(frame, band), frame, band, x0, z0)
-    assert fit is not None
-    assert abs(fit.speed_m_s - medium) < 10.0
-    assert math.hypot(fit.lateral_m - x, fit.axial_m - z) < 1e-3
 
 
 def test_placing_at_another_speed_keeps_the_arrival_times():

@@ -13,16 +13,6 @@ the array sees it); the phase of that comparison at the carrier is the element's
 finer than a sample. Residual delays within a half carrier period are unambiguous, which a first
 guess from any speed in 1300-1800 m/s meets once the apex has been placed at that speed (the
 placement absorbs most of a speed error into the apex position; what is left is the curvature).
-A reflection of the source always arrives after it on every element (its path, via the
-reflector, is longer), so where one overlaps it contaminates the trailing part of the waveform
-first. So the fit is made twice: with each element's phase read on the whole window, and on its
-leading part only (up to `phase_until_s` about the modelled arrival); the leading fit is taken
-where the two differ by more than `switch_sigma` of their spread (on weak sources the leading
-fit alone is the noisier of the two). In both, the delay common to all elements is the
-stack's envelope centroid over the whole window (a centroid of a cut window would sit early by
-a constant, and a constant error in the times bends the parabola). A reflection's overlap varies
-smoothly along the aperture, so it bends the phases into a different curvature (a speed 30-70 m/s
-off) with a small rms, which robust weighting of residuals cannot see.
 The times read are then fitted with the parabola (weighted least squares in t^2, linear in its
 three coefficients), and read again along the fitted curve, `iterations` times in all. Weights
 are the elements' coherent energy, so dead or saturated elements and those the waveform does not
@@ -67,9 +57,6 @@ class SpeedFitSettings:
     half_window_s: float = 1.2e-6      # each element's samples about its modelled arrival
     max_rms_cycles: float = 0.125      # a fit whose times scatter more than this (carrier cycles) did not lock on
     tukey_c: float = 4.685             # the biweight's cut-off, in robust standard deviations
-    phase_until_s: float = -0.35e-6    # the leading fit reads phases from the window's start to this, about the arrival
-    leading_iterations: int = 2        # the leading fit's readings, from the whole fit's curve
-    switch_sigma: float = 2.0          # the leading fit replaces the whole one when their slownesses differ by this
 
 
 SPEED_FIT = SpeedFitSettings()
@@ -107,26 +94,6 @@ def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, la
     """
     if iq.shape != (frame.n_samples + 2, frame.n_channels):
         raise ValueError(f"baseband of shape {iq.shape} is not the frame's ({frame.n_samples} + 2, {frame.n_channels})")
-    half = max(2, math.ceil(settings.half_window_s * frame.fs_hz))
-    whole = _fit(iq, frame, band, (lateral_m, axial_m, frame.sound_speed_m_s), settings, half, settings.iterations)
-    if whole is None:                          # no lock on the whole window: none on a part of it
-        return None
-    # from the whole fit's curve, within a fraction of a cycle of the leading part's: fewer readings
-    leading = _fit(iq, frame, band, (whole.lateral_m, whole.axial_m, whole.speed_m_s), settings,
-                   min(half, max(1 - half, round(settings.phase_until_s * frame.fs_hz))), settings.leading_iterations)
-    if leading is None:
-        return whole
-    # the two read the same leading samples, so this bound on their difference's spread is generous
-    spread = math.sqrt(1.0 / whole.weight + 1.0 / leading.weight)
-    if abs(1.0 / whole.speed_m_s - 1.0 / leading.speed_m_s) > settings.switch_sigma * spread:
-        return leading
-    return whole
-
-
-def _fit(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, start: tuple[float, float, float],
-         settings: SpeedFitSettings, tail: int, iterations: int) -> SpeedFit | None:
-    """One fit from `start` (x, z, c), the elements' phases read on the window's taps up to `tail` (all: `half`)."""
-    lateral_m, axial_m, speed_m_s = start
     xe = element_lateral_m(frame).astype(np.float64)
     fc = band.carrier_bin * frame.fs_hz / band.n_samples
     half = max(2, math.ceil(settings.half_window_s * frame.fs_hz))
@@ -137,7 +104,7 @@ def _fit(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, start: 
     ok, x, z, c, a, rms, inv_a_u = _fit_loop(
         np.ascontiguousarray(iq).reshape(-1), frame.n_samples, frame.n_channels, PHASE_TABLE,
         np.float32(turns_per_sample(band)), frame.fs_hz, frame.t0_s * frame.fs_hz,
-        fc, xe, length_m, lateral_m, max(axial_m, 1e-3), speed_m_s, half, tail, iterations,
+        fc, xe, length_m, lateral_m, max(axial_m, 1e-3), frame.sound_speed_m_s, half, settings.iterations,
         settings.tukey_c, 0.9 * lo, 1.1 * hi)
     if not ok:
         return None
@@ -152,7 +119,7 @@ def _fit(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, start: 
 @numba.njit(cache=True, nogil=True)
 def _fit_loop(flat: Any, n_samples: int, n_channels: int, phase: Any, turns_per_sample: Any, fs_hz: float,
               t0_samples: float, fc_hz: float, xe: Any, length_m: float, x: float, z: float, c: float, half: int,
-              tail: int, iterations: int, tukey_c: float, c_min: float, c_max: float
+              iterations: int, tukey_c: float, c_min: float, c_max: float
               ) -> tuple[bool, float, float, float, float, float, float]:
     """`fit_speed`'s readings and parabola fits, compiled: (ok, x, z, c, a (s^2/m^2), rms (s), inv(normal)[0, 0]).
 
@@ -161,7 +128,6 @@ def _fit_loop(flat: Any, n_samples: int, n_channels: int, phase: Any, turns_per_
     """
     n = xe.shape[0]
     k_taps = 2 * half + 1
-    k_phase = half + min(tail, half) + 1
     u = xe / length_m
     delays = np.empty((k_taps, n), dtype=np.float32)
     aligned = np.empty((k_taps, n), dtype=np.complex64)
@@ -180,8 +146,7 @@ def _fit_loop(flat: Any, n_samples: int, n_channels: int, phase: Any, turns_per_
                 delays[k, i] = np.float32(centre + (k - half))
         delayed_loop(flat, delays, n_samples, n_channels, 1, phase, turns_per_sample, True, aligned)
         # each element against the stack (the sum over elements): its phase at the carrier is minus
-        # its delay, read on the waveform's leading part only (taps up to `tail`); the stack's
-        # envelope centroid, over the whole window, is the delay common to every element
+        # its delay; the stack's envelope centroid is the delay common to every element
         stack = np.zeros(k_taps, dtype=np.complex128)
         for k in range(k_taps):
             for i in range(n):
@@ -196,7 +161,7 @@ def _fit_loop(flat: Any, n_samples: int, n_channels: int, phase: Any, turns_per_
         peak = 0.0
         for i in range(n):
             g = 0j
-            for k in range(k_phase):
+            for k in range(k_taps):
                 g += stack[k].conjugate() * aligned[k, i]
             w[i] = g.real ** 2 + g.imag ** 2
             peak = max(peak, w[i])
