@@ -147,7 +147,7 @@ def test_training_a_few_steps_lowers_the_loss(tmp_path: Path) -> None:
     write_dataset(tmp_path / "tiny", 48, seed=11, shard_frames=24)
     out = tmp_path / "tiny.pt"
     result = train(TrainConfig(tmp_path / "tiny", out, seed=4, epochs=4.0, batch_size=8, lr=3e-3, threads=1,
-                               width=64))
+                               width=64, lateral_width=16))
     assert result is not None and result.steps == 24
     first, last = np.mean(result.losses[:4]), np.mean(result.losses[-4:])
     assert last < 0.7 * first
@@ -155,6 +155,7 @@ def test_training_a_few_steps_lowers_the_loss(tmp_path: Path) -> None:
     assert (tmp_path / "tiny.pt.sha256").read_text().split()[0] == digest == result.sha256
     det = LearnedDetector(out)
     assert det.name == "amplitude_aware" and det.checksum == digest and det.config.head_width == 64
+    assert det.config.widths == (16, 16)
     (tmp_path / "tiny.pt.sha256").write_text("0" * 64 + "  tiny.pt\n")
     with pytest.raises(ValueError, match="does not match"):
         LearnedDetector(out)
