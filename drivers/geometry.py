@@ -59,6 +59,16 @@ def quaternion_xyzw_from_rotation(rotation: FloatArray) -> tuple[float, float, f
     return (x, y, z, w)
 
 
+def quaternions_xyzw_from_rotation_vectors(rotvecs: npt.ArrayLike) -> FloatArray:
+    """(n, 3) rotation vectors -> (n, 4) unit quaternions (x, y, z, w), w >= 0, in one `Rotation`.
+
+    Why a batch: a pose stream brings 500 rotation vectors a second, and a `Rotation` per pose costs
+    far more than the arithmetic.
+    """
+    q = Rotation.from_rotvec(np.asarray(rotvecs, dtype=np.float64).reshape(-1, 3)).as_quat(canonical=True)
+    return np.asarray(q, dtype=np.float64).reshape(-1, 4)
+
+
 def rotation_from_quaternion_xyzw(x: float, y: float, z: float, w: float) -> FloatArray:
     """The rotation of a quaternion (x, y, z, w); it need not be of unit length."""
     return _matrix(Rotation.from_quat([float(x), float(y), float(z), float(w)]))

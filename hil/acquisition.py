@@ -432,8 +432,8 @@ class Acquisition:
         """Record the pose samples that arrived; a gap over `pose_stall_ms` is a fault."""
         samples: list[PoseSample] = self.devices.robot.drain_poses()
         log_ns = self.clock.now_ns()
-        for s in samples:
-            self.recorder.write("/tf", msg.tf_tool_tip(s), max(log_ns, s.t_ns))
+        for s, tf in zip(samples, msg.tf_tool_tips(samples), strict=True):
+            self.recorder.write("/tf", tf, max(log_ns, s.t_ns))
         self.stats.poses += len(samples)
         if self._last_pose_ns is not None:
             stall_ns = self.watchdog.pose_stall_ms * 1e6

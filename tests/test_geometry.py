@@ -11,6 +11,7 @@ from drivers.geometry import (
     RigidTransform,
     euler_xyz_deg_from_rotation,
     quaternion_xyzw_from_rotation,
+    quaternions_xyzw_from_rotation_vectors,
     rotation_from_euler_xyz_deg,
     rotation_from_quaternion_xyzw,
     rotation_from_rotation_vector,
@@ -105,3 +106,18 @@ def test_from_ros_reads_a_geometry_msgs_transform():
 
     t = RigidTransform.from_ros(V(x=0.1, y=0.2, z=0.3), V(x=0.0, y=0.0, z=S, w=S))
     assert np.allclose(t.rotation, RZ90) and np.allclose(t.translation_m, [0.1, 0.2, 0.3])
+
+
+def test_a_batch_of_rotation_vectors_gives_each_ones_quaternion() -> None:
+    rng = np.random.default_rng(9)
+    axes = rng.standard_normal((200, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    rotvecs = axes * rng.uniform(0.0, np.pi, (200, 1))
+    rotvecs[0] = [0.0, 0.0, 0.0]
+    rotvecs[1] = [np.pi, 0.0, 0.0]                              # w = 0: the sign convention's edge
+    quats = quaternions_xyzw_from_rotation_vectors(rotvecs)
+    assert quats.shape == (200, 4) and np.all(quats[:, 3] >= 0)
+    for rv, q in zip(rotvecs, quats, strict=True):
+        one = quaternion_xyzw_from_rotation(rotation_from_rotation_vector(rv))
+        assert np.allclose(q, one, atol=1e-12) or np.allclose(q, -np.asarray(one), atol=1e-12) and abs(q[3]) < 1e-12
+    assert quaternions_xyzw_from_rotation_vectors(np.zeros((0, 3))).shape == (0, 4)

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from drivers.geometry import RigidTransform
+from drivers.geometry import RigidTransform, quaternions_xyzw_from_rotation_vectors
 from drivers.interfaces import ChannelFrame, LaserPulse, PoseSample
 from hil.tracking.detection import Detection
 from hil.tracking.tracker import TipEstimate
@@ -39,9 +40,26 @@ def transform_stamped(t_ns: int, parent: str, child: str, transform: RigidTransf
     }
 
 
-def tf_tool_tip(sample: PoseSample) -> dict[str, Any]:
-    transform = RigidTransform.from_rotation_vector(sample.pose.position_m, sample.pose[3:6])
-    return {"transforms": [transform_stamped(sample.t_ns, BASE_FRAME, TOOL_TIP_FRAME, transform)]}
+def tf_tool_tips(samples: Sequence[PoseSample]) -> list[dict[str, Any]]:
+    """One `/tf` message per pose sample, the tool tip in `base`.
+
+    The quaternions of all the samples in one conversion (rotation vector to quaternion directly):
+    a run records 500 poses a second, and two conversions per pose through a rotation matrix, each
+    a `Rotation` of its own, cost more than everything else the pose stream needs.
+    """
+    if not samples:
+        return []
+    quats = quaternions_xyzw_from_rotation_vectors([s.pose[3:6] for s in samples])
+    out = []
+    for s, (qx, qy, qz, qw) in zip(samples, quats.tolist(), strict=True):
+        tx, ty, tz = (float(v) for v in s.pose.position_m)
+        out.append({"transforms": [{
+            "header": header(s.t_ns, BASE_FRAME),
+            "child_frame_id": TOOL_TIP_FRAME,
+            "transform": {"translation": {"x": tx, "y": ty, "z": tz},
+                          "rotation": {"x": qx, "y": qy, "z": qz, "w": qw}},
+        }]})
+    return out
 
 
 def tf_static_probe(t_ns: int, probe_in_base: RigidTransform) -> dict[str, Any]:
