@@ -119,5 +119,6 @@ def test_a_batch_of_rotation_vectors_gives_each_ones_quaternion() -> None:
     assert quats.shape == (200, 4) and np.all(quats[:, 3] >= 0)
     for rv, q in zip(rotvecs, quats, strict=True):
         one = quaternion_xyzw_from_rotation(rotation_from_rotation_vector(rv))
-        assert np.allclose(q, one, atol=1e-12) or np.allclose(q, -np.asarray(one), atol=1e-12) and abs(q[3]) < 1e-12
+        # the same quaternion, or at w = 0 its negative (both have w >= 0 there)
+        assert np.allclose(q, one, atol=1e-12) or (np.allclose(q, -np.asarray(one), atol=1e-12) and abs(q[3]) < 1e-12)
     assert quaternions_xyzw_from_rotation_vectors(np.zeros((0, 3))).shape == (0, 4)
