@@ -81,3 +81,18 @@ def test_the_biweight_weighs_about_the_weighted_median() -> None:
     weights = _biweight(residual, w, 4.685)
     assert np.all(weights[:6] == 0.0)                        # the outliers count for nothing
     assert np.all(weights[6:] > 0.5) and np.all(weights <= 1.0)
+
+
+def test_making_a_detector_compiles_the_loops_before_any_frame() -> None:
+    """A run builds its detector before it connects; the first pulse must not wait for numba."""
+    import subprocess
+    import sys
+
+    code = ("from hil.tracking.registry import make_detector\n"
+            "from hil.tracking.delay_kernel import delayed_loop\n"
+            "from hil.tracking.sound_speed import _fit_loop\n"
+            "assert not delayed_loop.signatures and not _fit_loop.signatures\n"
+            "make_detector('das')\n"
+            "assert delayed_loop.signatures and _fit_loop.signatures, 'not compiled'\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]

@@ -95,6 +95,14 @@ def make_detector(name: str, base_dir: Path | None = None, precision: str = "aut
     `precision`: the learned networks' arithmetic (`auto`, `float32`, `bfloat16`); an exported
     program runs as it was exported, delay-and-sum has no network.
     """
+    detector = _make(name, base_dir, precision)
+    from hil.tracking.sound_speed import compile_loops
+
+    compile_loops()        # every detector places and fits with them: compiled now, not on the first frame
+    return detector
+
+
+def _make(name: str, base_dir: Path | None, precision: str) -> Detector:
     from hil.tracking.exported import EXPORTED_SUFFIX, ExportedDetector, is_exported
 
     if is_weights_file(name):

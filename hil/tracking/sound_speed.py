@@ -21,6 +21,7 @@ reach count for little.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 from typing import Any
@@ -30,11 +31,13 @@ import numpy as np
 import numpy.typing as npt
 
 from drivers.interfaces import ChannelFrame
+from drivers.probe import P4_2V
 from hil.tracking.amplitude import DEFAULT_CENTRE_FREQUENCY_HZ
 from hil.tracking.coherent import (
     MATCHED_FRACTIONAL_BANDWIDTH,
     Band,
     baseband,
+    beamform_points,
     element_lateral_m,
     fine_apex,
     matched_band,
@@ -43,8 +46,8 @@ from hil.tracking.coherent import (
 from hil.tracking.delay_kernel import PHASE_TABLE, delayed_loop
 from hil.tracking.detection import Detection
 
-__all__ = ["SPEED_FIT", "SPEED_RANGE_M_S", "SpeedFit", "SpeedFitSettings", "fit_speed", "place_at_speed",
-           "speed_in_range", "with_measured_speed"]
+__all__ = ["SPEED_FIT", "SPEED_RANGE_M_S", "SpeedFit", "SpeedFitSettings", "compile_loops", "fit_speed",
+           "place_at_speed", "speed_in_range", "with_measured_speed"]
 
 SPEED_RANGE_M_S = (1300.0, 1800.0)    # what a header, a protocol number or an estimate may be
 
@@ -258,6 +261,23 @@ def _biweight(residual_s: Any, w: Any, tukey_c: float) -> Any:
         if v < 1.0:
             out[i] = (1.0 - v * v) ** 2
     return out
+
+
+@functools.cache
+def compile_loops() -> None:
+    """Compile every numba loop the detectors run (or load it from numba's cache), on a blank frame.
+
+    Why: numba compiles a loop at its first call, and a detector's first frame would pay for it:
+    seconds on a machine that has not compiled them yet, a few hundred milliseconds to load them
+    from the cache. `make_detector` calls this, so the cost falls before a run connects its
+    devices, not on the first pulse. Once per process.
+    """
+    frame = ChannelFrame(np.zeros((1024, P4_2V.n_elements), dtype=np.int16), P4_2V.fs_hz, 1540.0, P4_2V.pitch_m,
+                         0.0, 0, 0, 0)
+    band = matched_band(frame.n_samples, frame.fs_hz, DEFAULT_CENTRE_FREQUENCY_HZ, MATCHED_FRACTIONAL_BANDWIDTH)
+    iq = baseband(frame, band)
+    beamform_points(iq, frame, band, np.zeros(1), np.full(1, 0.03))
+    fit_speed(iq, frame, band, 0.0, 0.03)
 
 
 def place_at_speed(lateral_m: float, axial_m: float, speed_m_s: float, new_speed_m_s: float,
