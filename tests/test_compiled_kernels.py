@@ -10,7 +10,7 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
-from hil.tracking.delay_kernel import PHASE_TABLE, delayed_baseband
+from hil.tracking.delay_kernel import PHASE_TABLE, check_baseband, delayed_baseband
 from hil.tracking.sound_speed import _biweight, _solve3, _weighted_median
 
 
@@ -37,14 +37,15 @@ def _numpy_delayed(iq: npt.NDArray[np.complex64], s: npt.NDArray[np.float32], el
     return a
 
 
-@pytest.mark.parametrize("element_step", [1, 4])
+@pytest.mark.parametrize("element_step", [1, 3, 4])
 @pytest.mark.parametrize("carrier", [True, False])
 def test_the_delay_loop_gives_numpys_bits(element_step: int, carrier: bool) -> None:
     rng = np.random.default_rng(3)
     n_s, n_ch = 1024, 64
     iq = (rng.standard_normal((n_s + 2, n_ch)) + 1j * rng.standard_normal((n_s + 2, n_ch))).astype(np.complex64) * 300
     iq[n_s:] = 0
-    s = rng.uniform(-40.0, n_s + 40.0, (37, 5, n_ch // element_step)).astype(np.float32)
+    n_el = len(range(0, n_ch, element_step))                  # as `xe[::element_step]` has
+    s = rng.uniform(-40.0, n_s + 40.0, (37, 5, n_el)).astype(np.float32)
     s[0, 0, :3] = [np.nan, n_s - 1.0, n_s - 1.5]                # NaN, the last sample, just inside it
     got = delayed_baseband(iq, s, element_step, PHASE_TABLE, 26.0 / n_s * len(PHASE_TABLE), carrier)
     want = _numpy_delayed(iq, s, element_step, 26.0 / n_s * len(PHASE_TABLE), carrier)
@@ -55,8 +56,11 @@ def test_the_delay_loop_gives_numpys_bits(element_step: int, carrier: bool) -> N
 
 def test_the_delay_loop_refuses_more_elements_than_the_baseband_has() -> None:
     iq = np.zeros((10, 8), dtype=np.complex64)
+    delayed_baseband(iq, np.zeros((3, 3), dtype=np.float32), 3, PHASE_TABLE, 1.0, True)   # channels 0, 3, 6
     with pytest.raises(ValueError, match="do not fit 8 channels"):
         delayed_baseband(iq, np.zeros((3, 3), dtype=np.float32), 4, PHASE_TABLE, 1.0, True)
+    with pytest.raises(ValueError, match="is not the frame's"):
+        check_baseband(iq, 10, 8)
 
 
 def test_the_3x3_solver_agrees_with_numpy_and_refuses_a_singular_system() -> None:

@@ -529,7 +529,7 @@ def test_evidence_at_reads_the_network_where_the_source_is() -> None:
 
 def test_evidence_at_agrees_with_the_decodes_vectorised_heat_mass() -> None:
     """evidence_at is a scalar fast path; it must read the same cell and mass as decode's helpers."""
-    from hil.tracking.learned.model import _class_mass, _window_heat, first_arrival_s
+    from hil.tracking.learned.model import _class_mass, _window_heat, first_arrival_s, target_mass
 
     det = LearnedDetector(SHIPPED)
     cfg = det.config
@@ -540,7 +540,8 @@ def test_evidence_at_agrees_with_the_decodes_vectorised_heat_mass() -> None:
         i = math.floor(float(first_arrival_s(x, z, c, cfg)) * cfg.fs_hz / cfg.axial_stride)
         j = math.floor((x - cfg.lateral_range_m[0]) / cfg.lateral_cell_m)
         if 0 <= i < cfg.n_rows and 0 <= j < cfg.n_lateral:
-            expected = tuple(_class_mass(_window_heat(out.numpy()[:2], np.array([i]), np.array([j])), cfg)[:, 0])
+            window = _window_heat(out.numpy()[:2], np.array([i]), np.array([j]))
+            expected = tuple(_class_mass(window, target_mass(cfg))[:, 0])
         else:
             expected = (0.0, 0.0)
         assert evidence_at(out, x, z, c, cfg) == pytest.approx(expected, abs=1e-12)

@@ -26,7 +26,7 @@ import scipy.fft
 from drivers import probe
 from drivers.interfaces import ChannelFrame
 from hil.tracking.amplitude import DEFAULT_CENTRE_FREQUENCY_HZ
-from hil.tracking.delay_kernel import PHASE_TABLE, delayed_baseband
+from hil.tracking.delay_kernel import PHASE_TABLE, check_baseband, delayed_baseband
 
 __all__ = [
     "MATCHED_FRACTIONAL_BANDWIDTH",
@@ -127,8 +127,7 @@ _element_lateral_m = element_lateral_m
 def _delayed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band,
              s: npt.NDArray[np.float32], carrier: bool = True, element_step: int = 1) -> npt.NDArray[np.complex64]:
     """Per element, the baseband at delay `s` (samples, last axis = element), carrier restored."""
-    if iq.shape != (frame.n_samples + 2, frame.n_channels):
-        raise ValueError(f"baseband of shape {iq.shape} is not the frame's ({frame.n_samples} + 2, {frame.n_channels})")
+    check_baseband(iq, frame.n_samples, frame.n_channels)
     return delayed_baseband(iq, s, element_step, PHASE_TABLE, turns_per_sample(band), carrier)
 
 

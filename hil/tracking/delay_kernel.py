@@ -5,8 +5,8 @@ Why compiled: every coherent image, arrival-time reading and waveform subtractio
 over the arrays (truncate, fraction, two gathers, the interpolation, the phase lookup and its
 product), each with its own temporary, and a few of those per network peak were a fifth of the
 learned detector's time after its network. One pass in numba does the same float32 arithmetic
-without the temporaries. Compiled once per machine (`cache=True` keeps it beside this module), and
-`nogil`: the baseband of the next frame's placement can run on another thread meanwhile.
+without the temporaries. Compiled once per machine (`cache=True` keeps it beside this module;
+`sound_speed.compile_loops` does it before a run connects).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numba
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["PHASE_TABLE", "delayed_baseband", "delayed_loop"]
+__all__ = ["PHASE_TABLE", "check_baseband", "delayed_baseband", "delayed_loop"]
 
 # one carrier turn in 4096 steps (0.09 degree): the phase of a delay is looked up, not computed
 PHASE_TABLE = np.exp(1j * (2 * np.pi * np.arange(4096) / 4096)).astype(np.complex64)
@@ -43,12 +43,18 @@ def delayed_loop(flat: Any, delays: Any, n_samples: int, n_channels: int, elemen
             value = a + (flat[idx + n_channels] - a) * frac
             if carrier:
                 turn = phase[np.int32(s * turns_per_sample) & mask]
-                # the product as numpy's complex64 loop forms it, with a fused multiply-add per part
-                # (exact in float64, then rounded once): the same bits as the numpy code this replaced
+                # the product as numpy's complex64 multiply forms it, a fused multiply-add per part
+                # (exact in float64, then rounded once): numpy's bits (tests/test_compiled_kernels.py)
                 vr, vi, tr, ti = value.real, value.imag, turn.real, turn.imag
                 value = np.complex64(complex(np.float32(np.float64(vr) * tr - np.float64(vi * ti)),
                                              np.float32(np.float64(vr) * ti + np.float64(vi * tr))))
             out[p, j] = value
+
+
+def check_baseband(iq: npt.NDArray[np.complex64], n_samples: int, n_channels: int) -> None:
+    """The compiled loops index `iq` unchecked: a baseband of another frame's shape is refused here."""
+    if iq.shape != (n_samples + 2, n_channels):
+        raise ValueError(f"baseband of shape {iq.shape} is not the frame's ({n_samples} + 2, {n_channels})")
 
 
 def delayed_baseband(iq: npt.NDArray[np.complex64], delays_samples: npt.NDArray[np.float32], element_step: int,
@@ -60,7 +66,7 @@ def delayed_baseband(iq: npt.NDArray[np.complex64], delays_samples: npt.NDArray[
     n_samples, n_channels = iq.shape[0] - 2, iq.shape[1]
     shape = delays_samples.shape
     delays = np.ascontiguousarray(delays_samples, dtype=np.float32).reshape(-1, shape[-1])
-    if shape[-1] * element_step > n_channels or element_step < 1:
+    if element_step < 1 or (shape[-1] - 1) * element_step >= n_channels:
         raise ValueError(f"{shape[-1]} elements every {element_step} do not fit {n_channels} channels")
     out = np.empty(delays.shape, dtype=np.complex64)
     delayed_loop(np.ascontiguousarray(iq).reshape(-1), delays, n_samples, n_channels, element_step, phase,

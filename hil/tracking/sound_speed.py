@@ -43,7 +43,7 @@ from hil.tracking.coherent import (
     matched_band,
     turns_per_sample,
 )
-from hil.tracking.delay_kernel import PHASE_TABLE, delayed_loop
+from hil.tracking.delay_kernel import PHASE_TABLE, check_baseband, delayed_loop
 from hil.tracking.detection import Detection
 
 __all__ = ["SPEED_FIT", "SPEED_RANGE_M_S", "SpeedFit", "SpeedFitSettings", "compile_loops", "fit_speed",
@@ -95,8 +95,7 @@ def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, la
     None when the arrival times do not determine a speed in `SPEED_RANGE_M_S` (too few elements
     reached, or times that scatter about every parabola).
     """
-    if iq.shape != (frame.n_samples + 2, frame.n_channels):
-        raise ValueError(f"baseband of shape {iq.shape} is not the frame's ({frame.n_samples} + 2, {frame.n_channels})")
+    check_baseband(iq, frame.n_samples, frame.n_channels)
     xe = element_lateral_m(frame).astype(np.float64)
     fc = band.carrier_bin * frame.fs_hz / band.n_samples
     half = max(2, math.ceil(settings.half_window_s * frame.fs_hz))

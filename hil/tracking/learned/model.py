@@ -33,7 +33,6 @@ nearest x (clipped to the array). Rows are `axial_stride` samples; lateral cells
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import asdict, dataclass, field
 from typing import get_args
@@ -466,13 +465,8 @@ MASS_WINDOW = (3, 3)        # (rows, lateral cells) summed for a detection's sco
 
 def target_mass(cfg: ModelConfig, window: tuple[int, int] = MASS_WINDOW) -> float:
     """Sum of a target Gaussian over `window` cells around its centre: a perfect peak's evidence."""
-    return _gaussian_mass(cfg.sigma_rows, cfg.sigma_cells, window)
-
-
-@functools.lru_cache(maxsize=8)
-def _gaussian_mass(sigma_rows: float, sigma_cells: float, window: tuple[int, int]) -> float:
-    rows = sum(math.exp(-0.5 * (k / sigma_rows) ** 2) for k in range(-(window[0] // 2), window[0] // 2 + 1))
-    cols = sum(math.exp(-0.5 * (k / sigma_cells) ** 2) for k in range(-(window[1] // 2), window[1] // 2 + 1))
+    rows = sum(math.exp(-0.5 * (k / cfg.sigma_rows) ** 2) for k in range(-(window[0] // 2), window[0] // 2 + 1))
+    cols = sum(math.exp(-0.5 * (k / cfg.sigma_cells) ** 2) for k in range(-(window[1] // 2), window[1] // 2 + 1))
     return rows * cols
 
 
@@ -498,9 +492,9 @@ def _window_heat(logits: npt.NDArray[np.floating], rows: npt.NDArray[np.int64],
     return heat
 
 
-def _class_mass(window: npt.NDArray[np.float64], cfg: ModelConfig) -> npt.NDArray[np.float64]:
-    """(2, cells): each class's heat in `_window_heat`'s windows, over a perfect peak's, 0..1."""
-    clipped: npt.NDArray[np.float64] = np.clip(window.sum(axis=2) / target_mass(cfg), 0.0, 1.0)
+def _class_mass(window: npt.NDArray[np.float64], perfect: float) -> npt.NDArray[np.float64]:
+    """(2, cells): each class's heat in `_window_heat`'s windows over a perfect peak's (`target_mass`), 0..1."""
+    clipped: npt.NDArray[np.float64] = np.clip(window.sum(axis=2) / perfect, 0.0, 1.0)
     return clipped
 
 
@@ -541,19 +535,12 @@ def decode(out: torch.Tensor, sound_speed_m_s: float, cfg: ModelConfig, threshol
     if not 0.0 < threshold < 1.0:
         raise ValueError(f"threshold must lie in (0, 1), not {threshold}")
     o = out.detach().numpy()
-    n_rows, n_cols = o.shape[1:]
-    # numpy, and only at the cells above the threshold: a dozen whole-map torch ops cost 2 ms. The
-    # comparison runs in the order the network writes its output, (row, channel, lateral cell), where
-    # both heatmaps of a row are one contiguous run (no copy for `InferencePlan`'s output); the
-    # candidates are then put back in (class, row, col) order, which is the order ties are broken in.
-    by_row = np.ascontiguousarray(o.transpose(1, 0, 2)).reshape(n_rows, -1)[:, : 2 * n_cols]
-    hit = np.flatnonzero(by_row > math.log(threshold / (1.0 - threshold)))   # 1-D: 5 x faster than argwhere
-    if hit.size == 0:
+    # numpy, and only at the cells above the threshold: a dozen whole-map torch ops cost 2 ms
+    above = np.flatnonzero(o[:2] > math.log(threshold / (1.0 - threshold)))   # 1-D: 5 x faster than argwhere
+    if above.size == 0:
         return []
-    row, rest = np.divmod(hit, 2 * n_cols)
-    cls, col = np.divmod(rest, n_cols)
-    order = np.argsort((cls * n_rows + row) * n_cols + col)
-    cls, row, col = cls[order], row[order], col[order]
+    cls, cell = np.divmod(above, o.shape[1] * o.shape[2])                      # (class, row, col), C order
+    row, col = np.divmod(cell, o.shape[2])
     window = _window_heat(o[:2], row, col)                       # (2, candidates, 9)
     own = window[cls, np.arange(cls.size)]
     keep = own[:, 4] >= own.max(axis=1)                          # 3 x 3 local maxima of the candidate's class
@@ -566,7 +553,7 @@ def decode(out: torch.Tensor, sound_speed_m_s: float, cfg: ModelConfig, threshol
     order = np.argsort(-scores, kind="stable")[: 4 * max_detections]
     cells, values = cells[order], scores[order]
     off = o[2:, cells[:, 1], cells[:, 2]]
-    evidence = _class_mass(window[:, order], cfg)                # (2, candidates): both classes
+    evidence = _class_mass(window[:, order], mass)               # (2, candidates): both classes
     t = (cells[:, 1] + off[0]) * cfg.axial_stride / cfg.fs_hz
     x = cfg.lateral_range_m[0] + (cells[:, 2] + off[1]) * cfg.lateral_cell_m
     dx = x - _nearest_element(x, cfg)
