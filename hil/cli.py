@@ -376,8 +376,10 @@ def train(
     head_hard_frames: Annotated[int, typer.Option(help="more head frames with a bright reflection near its source "
                                                   "(weighted to their share)")] = 6000,   # head_fit.HEAD_HARD_FRAMES
     init: Annotated[Path | None, typer.Option(help="fine-tune: start from this weights file's network")] = None,
-    width: Annotated[int, typer.Option(help="channels of the network's temporal part (cost goes as width^2)")] = 128,
-    lateral_width: Annotated[int, typer.Option(help="channels of the two convolutions across elements")] = 32,
+    width: Annotated[int | None, typer.Option(help="channels of the network's temporal part (cost goes as "
+                                              "width^2); default 128, a fine-tune keeps its parent's")] = None,
+    lateral_width: Annotated[int | None, typer.Option(help="channels of the two convolutions across elements; "
+                                                      "default 32, a fine-tune keeps its parent's")] = None,
     sim_data: Annotated[list[Path] | None, typer.Option(help="simulated dataset(s) mixed with recorded --data "
                                                         "(fine-tuning)")] = None,
     sim_frames: Annotated[int, typer.Option(help="also render this many Table I frames to mix in")] = 0,

@@ -334,3 +334,16 @@ def test_hil_train_under_torchrun_with_two_processes_matches_one(recorded_run: P
     apart = torch.cat([(b["state_dict"][k] - a["state_dict"][k]).flatten() for k in keys]).norm()
     print(f"two processes against one: {float(apart / moved):.2e} of what training moved")
     assert moved > 0 and apart / moved < TORCHRUN_TOLERANCE, float(apart / moved)
+
+
+def test_a_fine_tune_keeps_its_parents_shape_and_refuses_another(tiny_parent: Path, tmp_path: Path) -> None:
+    write_dataset(tmp_path / "d", 16, seed=22, shard_frames=16)
+    for widths, option in (({"width": 64}, "--width 64"), ({"lateral_width": 16}, "--lateral-width 16")):
+        with pytest.raises(ValueError, match=f"{option}: parent.pt's network is"):
+            train(TrainConfig(tmp_path / "d", tmp_path / "child.pt", epochs=1.0, batch_size=8, threads=1,
+                              init_weights=tiny_parent, **widths))
+        assert not (tmp_path / "child.pt").exists()
+    assert train(TrainConfig(tmp_path / "d", tmp_path / "child.pt", epochs=1.0, batch_size=8, threads=1,
+                             init_weights=tiny_parent, width=32, lateral_width=32)) is not None
+    child = torch.load(tmp_path / "child.pt", weights_only=True)["config"]
+    assert child["head_width"] == 32 and child["widths"] == [32, 32]

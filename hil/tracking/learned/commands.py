@@ -119,10 +119,10 @@ def recorded_dataset_command(runs: list[Path], out: Path, shard_frames: int, con
 
 def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: int, lr: float,
                   max_frames: int | None, threads: int, checkpoint_every: int, console: Console,
-                  bad_input: BadInput, head_frames: int = 0, init: Path | None = None, width: int = 128,
+                  bad_input: BadInput, head_frames: int = 0, init: Path | None = None, width: int | None = None,
                   head_hard_frames: int = 0, extra_data: tuple[Path, ...] = (), sim_frames: int = 0,
                   sim_seed: int = 2, recorded_fraction: float = 0.5, head_recorded_match_mm: float = 3.0,
-                  lateral_width: int = 32) -> None:
+                  lateral_width: int | None = None) -> None:
     import os
 
     from hil.tracking.learned.dataset import load_manifest
@@ -142,7 +142,8 @@ def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: i
             recorded.append(folder)
         elif is_rig_world(manifest):
             rig_data.append(folder)
-    if epochs <= 0 or batch_size < 1 or lr <= 0 or width < 1 or lateral_width < 1 or sim_frames < 0:
+    if (epochs <= 0 or batch_size < 1 or lr <= 0 or (width is not None and width < 1)
+            or (lateral_width is not None and lateral_width < 1) or sim_frames < 0):
         raise bad_input("--epochs, --batch-size, --lr, --width and --lateral-width must be positive, --sim-frames "
                         "not negative")
     if not 0.0 < recorded_fraction <= 1.0:

@@ -70,8 +70,10 @@ class TrainConfig:
     checkpoint_every: int = 0         # also write the weights every N steps (0: only at the end)
     crop_samples: int | None = 512    # train on time crops holding the labels (half the cost); None: whole
     init_weights: Path | None = None  # fine-tune: start from this weights file's network
-    width: int = 128                  # `ModelConfig.head_width`, the temporal part: its cost goes as width^2
-    lateral_width: int = 32           # `ModelConfig.widths`, both convolutions across elements
+    # the network's shape: `ModelConfig.head_width` (the temporal part, its cost goes as width^2) and
+    # `ModelConfig.widths` (both convolutions across elements); None: 128 and 32, or a fine-tune's parent's
+    width: int | None = None
+    lateral_width: int | None = None
     extra_data: tuple[Path, ...] = ()  # more datasets (`hil train --data` repeated): recorded or simulated
     recorded_fraction: float = 0.5    # with recorded and simulated frames: the recorded share of each batch
     sim_frames: int = 0               # also render this many Table I frames as simulated training frames
@@ -323,11 +325,17 @@ def train(tc: TrainConfig, progress: Callable[[int, int, float], None] | None = 
         if not mixed and variant != cfg.variant and n_recorded == 0:
             raise ValueError(f"{tc.init_weights}: its model config differs from the one {tc.data} needs "
                              f"(variant {cfg.variant!r}, the data's {variant!r})")
+        for option, asked, parents in (("--width", tc.width, cfg.head_width),
+                                       ("--lateral-width", tc.lateral_width, cfg.widths[0])):
+            if asked is not None and asked != parents:
+                raise ValueError(f"{option} {asked}: {tc.init_weights.name}'s network is {parents} wide there, and "
+                                 f"a fine-tune keeps its parent's shape (leave {option} out)")
     else:
         variant = variant or "amplitude_aware"
+        lateral = 32 if tc.lateral_width is None else tc.lateral_width
         cfg = ModelConfig(n_channels=first.channel_data.shape[2], n_samples=first.channel_data.shape[1],
-                          fs_hz=first.fs_hz, pitch_m=first.element_pitch_m, variant=variant, head_width=tc.width,
-                          widths=(tc.lateral_width, tc.lateral_width))
+                          fs_hz=first.fs_hz, pitch_m=first.element_pitch_m, variant=variant,
+                          head_width=128 if tc.width is None else tc.width, widths=(lateral, lateral))
     offsets = np.cumsum([0] + [s.n_frames for s in shards])
     net = PANet(cfg)
     if tc.init_weights is not None:
@@ -446,8 +454,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--max-frames", type=int, default=None)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--init", type=Path, default=None, help="fine-tune from this weights file")
-    p.add_argument("--width", type=int, default=128, help="channels of the network's temporal part")
-    p.add_argument("--lateral-width", type=int, default=32, help="channels of the convolutions across elements")
+    p.add_argument("--width", type=int, default=None, help="channels of the network's temporal part (128; "
+                   "a fine-tune: its parent's)")
+    p.add_argument("--lateral-width", type=int, default=None, help="channels of the convolutions across elements "
+                   "(32; a fine-tune: its parent's)")
     from hil.tracking.learned.head_fit import HEAD_HARD_FRAMES, fit_head
 
     p.add_argument("--head-frames", type=int, default=8000, help="held-out frames for the waveform head (0: none)")
