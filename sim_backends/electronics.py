@@ -45,13 +45,12 @@ class Electronics:
 
 
 @functools.lru_cache(maxsize=2)
-def noise_table(fs_hz: float, band_hz: tuple[float, float], n_samples: int, n_channels: int,
-                rms_counts: float = 1.0) -> FloatArray:
-    """(rows + n_samples, n_channels) band-passed white Gaussian noise, `rms_counts` rms, each column independent.
+def noise_table(fs_hz: float, band_hz: tuple[float, float], n_samples: int, n_channels: int) -> FloatArray:
+    """(rows + n_samples, n_channels) band-passed white Gaussian noise, unit rms, each column independent.
 
     A fixed seed: the same table on every machine. Built once per process (about 17 MB for 64
-    channels) at the floor's own rms, so a frame adds (or, for its negative sign, subtracts) its
-    rows as they are: one pass over the frame, not a scaled copy and then a pass.
+    channels) at unit rms, whatever the floor: a frame scales the rows it takes, so a floor drawn
+    per frame (`hil dataset --rig`'s jitter) does not build the table again.
     """
     n = NOISE_TABLE_ROWS + n_samples
     white = np.random.default_rng(20260).standard_normal((n, n_channels), dtype=np.float32)
@@ -65,8 +64,6 @@ def noise_table(fs_hz: float, band_hz: tuple[float, float], n_samples: int, n_ch
     seq = np.fft.irfft(spectrum * weight[:, None], n, axis=0)
     seq /= np.sqrt(np.mean(seq * seq, axis=0, keepdims=True))
     table: FloatArray = np.ascontiguousarray(seq, dtype=np.float32)
-    if rms_counts != 1.0:
-        table *= np.float32(rms_counts)
     table.setflags(write=False)
     return table
 
@@ -99,7 +96,7 @@ def add_electronics(frames: FloatArray, fs_hz: float, electronics: Electronics, 
     """
     n_frames, n_samples, n_ch = frames.shape
     if electronics.noise_floor_counts > 0:
-        table = noise_table(fs_hz, electronics.noise_band_hz, n_samples, n_ch, electronics.noise_floor_counts)
+        table = noise_table(fs_hz, electronics.noise_band_hz, n_samples, n_ch)
         offsets: list[int]
         signs: list[int]
         if n_frames == 1:           # the same draws as with size=1, without its array's cost
@@ -108,11 +105,8 @@ def add_electronics(frames: FloatArray, fs_hz: float, electronics: Electronics, 
             offsets = [int(v) for v in np.asarray(rng.integers(0, NOISE_TABLE_ROWS, size=n_frames))]
             signs = [int(v) * 2 - 1 for v in np.asarray(rng.integers(0, 2, size=n_frames))]
         for j in range(n_frames):
-            rows = table[offsets[j] : offsets[j] + n_samples]
-            if signs[j] > 0:
-                frames[j] += rows
-            else:
-                frames[j] -= rows
+            scale = np.float32(signs[j] * electronics.noise_floor_counts)
+            frames[j] += table[offsets[j] : offsets[j] + n_samples] * scale
     if electronics.pickup_counts != 0:
         burst = _pickup_burst(n_samples, fs_hz, electronics.pickup_counts, electronics.pickup_ring_s,
                               electronics.pickup_frequency_hz)

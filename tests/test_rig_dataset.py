@@ -88,7 +88,12 @@ def test_rig_frames_are_labelled_with_the_worlds_tip_holder_and_wall_image(tmp_p
 
 
 def test_jittered_rig_frames_stay_within_the_documented_bounds_and_are_reproducible(tmp_path: Path) -> None:
+    from sim_backends.electronics import noise_table
+
+    noise_table.cache_clear()
     out = _dataset(tmp_path, "jit", frames=10)
+    # each frame draws its own noise floor; the band-passed noise table is built once, not per frame
+    assert noise_table.cache_info().misses == 1
     j = RigJitter()
     manifest = load_manifest(out)
     assert manifest["jitter"]["holder_offset_mm"] == j.holder_offset_mm
