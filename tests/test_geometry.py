@@ -122,3 +122,4 @@ def test_a_batch_of_rotation_vectors_gives_each_ones_quaternion() -> None:
         # the same quaternion, or at w = 0 its negative (both have w >= 0 there)
         assert np.allclose(q, one, atol=1e-12) or (np.allclose(q, -np.asarray(one), atol=1e-12) and abs(q[3]) < 1e-12)
     assert quaternions_xyzw_from_rotation_vectors(np.zeros((0, 3))).shape == (0, 4)
+
