@@ -114,6 +114,28 @@ def test_previews_decode_with_rosbags(run, read_mcap):
     assert np.asarray(beam.data).max() == 255
 
 
+@pytest.mark.parametrize("speed", [float("nan"), 900.0])
+def test_the_beamformed_preview_of_a_frame_with_an_impossible_header_is_black(speed, recwarn):
+    """Such a frame is recorded, not tracked: its preview is black, the size of every other one,
+    and no delay is computed from the header (a NaN one warned in numpy's cast to sample indices)."""
+    import dataclasses
+
+    from drivers.interfaces import ChannelFrame
+    from hil.recording.previews import BeamformedDisplay
+    from sim_backends.acoustics import ProbeGeometry, Sphere, render_frame
+
+    g = ProbeGeometry()
+    samples = render_frame(g, [Sphere(0.0, 40e-3)], 1540.0, 20.0, np.random.default_rng(0))
+    good = ChannelFrame(samples, g.fs_hz, 1540.0, g.pitch_m, 0.0, 0, 0, 0)
+    display = BeamformedDisplay()
+    img, lat, ax = display.image(good)
+    black, lat_b, ax_b = display.image(dataclasses.replace(good, sound_speed_m_s=speed))
+    assert img.max() == 255 and black.shape == img.shape == (111, 91)
+    assert not black.any()
+    assert np.array_equal(lat, lat_b) and np.array_equal(ax, ax_b)
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+
+
 def test_previews_are_off_by_default():
     assert load_protocol(ROOT / "protocols" / "lateral_sweep.yaml").recording.previews is False
 

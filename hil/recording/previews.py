@@ -37,6 +37,16 @@ class BeamformedDisplay:
         self.dynamic_range_db = dynamic_range_db
 
     def image(self, frame: ChannelFrame) -> tuple[npt.NDArray[np.uint8], Float, Float]:
+        """The frame's preview; black for a header speed no delay can be computed from (NaN, 900 m/s).
+
+        Why black: such a frame is recorded and not tracked (`Tracker.track`), and an image formed at
+        that speed would show nothing true of the medium.
+        """
+        from hil.tracking.sound_speed import speed_in_range
+
+        if not speed_in_range(frame.sound_speed_m_s):
+            lateral, axial = self.detector.config.grid_m()
+            return np.zeros((axial.size, lateral.size), dtype=np.uint8), lateral, axial
         das = self.detector.image(frame)
         img = das.image
         peak = float(img.max())

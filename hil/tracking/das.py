@@ -94,6 +94,14 @@ class DasConfig:
         if not self.score_coherence[0] < self.score_coherence[1]:
             raise ValueError("score_coherence must be increasing")
 
+    def grid_m(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """The coarse image's lateral and axial axes (m): both ends included, `coarse_step_m` apart."""
+        (x0, x1), (z0, z1) = self.lateral_range_m, self.axial_range_m
+        dx, dz = self.coarse_step_m
+        lateral = x0 + dx * np.arange(math.floor((x1 - x0) / dx + 1e-9) + 1, dtype=np.float64)
+        axial = z0 + dz * np.arange(math.floor((z1 - z0) / dz + 1e-9) + 1, dtype=np.float64)
+        return lateral, axial
+
 
 @dataclass(frozen=True)
 class DasImage:
@@ -164,10 +172,7 @@ class DelayAndSumDetector:
 
     def _build_tables(self, acq: _Acquisition) -> _Tables:
         cfg = self.config
-        (x0, x1), (z0, z1) = cfg.lateral_range_m, cfg.axial_range_m
-        dx, dz = cfg.coarse_step_m
-        lateral = x0 + dx * np.arange(math.floor((x1 - x0) / dx + 1e-9) + 1, dtype=np.float64)
-        axial = z0 + dz * np.arange(math.floor((z1 - z0) / dz + 1e-9) + 1, dtype=np.float64)
+        lateral, axial = cfg.grid_m()
         band = matched_band(acq.n_samples, acq.fs_hz, cfg.centre_frequency_hz, cfg.fractional_bandwidth)
         carrier_bin = band.carrier_bin
         xe = acq.element_lateral_m
