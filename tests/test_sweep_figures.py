@@ -2,12 +2,13 @@
 the README states for it, each with a stated margin.
 
 Claimed (`hil run protocols/lateral_sweep.yaml --seed 0`): 600 frames at 10 Hz; rejection 0.67 %
-(the validity window's first 4 frames); MAE against the robot 0.019 mm lateral, 0.103 mm axial
+(the validity window's first 4 frames); MAE against the robot 0.011 mm lateral, 0.100 mm axial
 (the axial part is the uncalibrated 0.6° tilt of the simulated probe); against the simulator's
-truth 0.017 / 0.013 mm (each tip placed with the run's pooled speed estimate).
+truth 0.011 / 0.010 mm (each tip placed with the run's pooled speed estimate).
 Margins: rejection up to one tip lost (each costs about 5 frames of the
-window), so at most 1.2 %; each MAE within 0.004 mm (about a quarter of the lateral figure) and
-the axial MAE against the robot within 0.005 mm. The same seed gives the same frames anywhere; only
+window), so at most 1.2 %; each MAE within 0.003 mm (about a quarter of the lateral figure: one
+tip a few millimetres off among the 596 moves a lateral MAE by 0.006 mm) and the axial MAE against
+the robot within 0.005 mm. The same seed gives the same frames anywhere; only
 the detector's arithmetic (bfloat16 or float32, by CPU) moves the figures, by far less than that.
 """
 
@@ -48,10 +49,10 @@ def test_the_default_sweep_rejects_what_it_claims(sweep_report):
 
 
 @pytest.mark.parametrize(("key", "claimed_mm", "margin_mm"), [
-    ("mae_lateral_mm", 0.019, 0.004),
-    ("mae_axial_mm", 0.103, 0.005),
-    ("truth_mae_lateral_mm", 0.017, 0.004),
-    ("truth_mae_axial_mm", 0.013, 0.004),
+    ("mae_lateral_mm", 0.011, 0.003),
+    ("mae_axial_mm", 0.100, 0.005),
+    ("truth_mae_lateral_mm", 0.011, 0.003),
+    ("truth_mae_axial_mm", 0.010, 0.003),
 ])
 def test_the_default_sweep_is_as_accurate_as_it_claims(sweep_report, key, claimed_mm, margin_mm):
     assert sweep_report[key] == pytest.approx(claimed_mm, abs=margin_mm), key

@@ -130,8 +130,41 @@ def test_on_the_learned_path_the_brighter_source_is_the_tip_though_the_fainter_s
     (b,) = [d for d in found if d.label == "source" and near(d, bright)]
     (f,) = [d for d in found if d.label == "source" and near(d, faint)]
     assert f.score > b.score + 0.05                        # the premise: the score alone picks the faint one
-    for d in (b, f):                                       # the amplitude is the channel data's
-        assert d.amplitude == pytest.approx(signal_amplitude(frame, d.lateral_m, d.axial_m), abs=1e-12)
+    for d in (b, f):              # the amplitude is the channel data's, where the detection lies at its speed
+        assert d.amplitude == pytest.approx(signal_amplitude(frame, d.lateral_m, d.axial_m,
+                                                             sound_speed_m_s=d.sound_speed_m_s), abs=1e-12)
     assert b.amplitude > f.amplitude + 0.2
     tip = Tracker(detector, tracking).track(frame).tip
     assert tip.detected and near(tip, bright), (tip, found)
+
+
+def test_every_detection_carries_the_amplitude_where_it_is_reported():
+    """The speed fit moves a detection (by millimetres beside the aperture's edge); its amplitude,
+    and the 0 that ranks it by score alone beyond the edge, are read where it is reported, at the
+    speed it was placed with. Read at the place before the fit, a detection reported inside the
+    aperture could compete by score alone: the default sweep's one outlier frame (a 3.8 mm error
+    the validity rule let through) was such a detection, chosen over the real tip."""
+    import math
+
+    from hil.tracking.amplitude import signal_amplitude
+    from hil.tracking.learned.dataset import render_shard
+    from hil.tracking.registry import make_detector
+    from sim_backends.acoustics import ProbeGeometry
+
+    detector = make_detector("amplitude_aware", precision="float32")
+    shard = render_shard(ProbeGeometry(), "amplitude_aware", 7, 0, 40, assumed_sound_speed_m_s=1540.0)
+    inside = beyond = 0
+    for f in range(shard.n_frames):
+        frame = shard.frame(f)
+        half_aperture = frame.n_channels * frame.element_pitch_m / 2
+        for d in detector.detect(frame):
+            speed = d.sound_speed_m_s if math.isfinite(d.sound_speed_m_s) else None
+            if abs(d.lateral_m) > half_aperture:
+                beyond += 1
+                assert d.amplitude == 0.0, d
+            else:
+                inside += 1
+                assert d.amplitude > 0.0, d
+                assert d.amplitude == pytest.approx(
+                    signal_amplitude(frame, d.lateral_m, d.axial_m, sound_speed_m_s=speed), abs=1e-12), d
+    assert inside >= 5 and beyond >= 5, (inside, beyond)

@@ -80,14 +80,17 @@ def signal_amplitude(
     lateral_m: float,
     axial_m: float,
     *,
+    sound_speed_m_s: float | None = None,
     centre_frequency_hz: float = DEFAULT_CENTRE_FREQUENCY_HZ,
     half_window_m: float = DEFAULT_HALF_WINDOW_M,
 ) -> float:
     """Mean over elements of the envelope along (lateral, axial)'s arrival curve, / frame max; 0..1.
 
-    Exactly 0 when |lateral_m| exceeds half the aperture (n_channels * pitch / 2): the apex was
-    not recorded.
+    The curve is drawn at `sound_speed_m_s`: the speed the position was placed with (None: the
+    frame's assumed speed). Exactly 0 when |lateral_m| exceeds half the aperture (n_channels *
+    pitch / 2): the apex was not recorded.
     """
+    speed = frame.sound_speed_m_s if sound_speed_m_s is None else sound_speed_m_s
     n_ch, n_s = frame.n_channels, frame.n_samples
     if abs(lateral_m) > n_ch * frame.element_pitch_m / 2 or n_s < 3 or n_ch < 1:
         return 0.0
@@ -95,8 +98,8 @@ def signal_amplitude(
     if peak <= 0.0:
         return 0.0
     xe = (np.arange(n_ch) - (n_ch - 1) / 2) * frame.element_pitch_m
-    arrival = (np.hypot(lateral_m - xe, axial_m) / frame.sound_speed_m_s - frame.t0_s) * frame.fs_hz
-    half = max(1, math.ceil(half_window_m / frame.sound_speed_m_s * frame.fs_hz))
+    arrival = (np.hypot(lateral_m - xe, axial_m) / speed - frame.t0_s) * frame.fs_hz
+    half = max(1, math.ceil(half_window_m / speed * frame.fs_hz))
     offsets = np.arange(-half, half + 1)
     rows = np.rint(arrival).astype(np.int64)[:, None] + offsets[None, :]
     inside = (rows >= 1) & (rows <= n_s - 2)

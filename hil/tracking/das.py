@@ -42,7 +42,7 @@ import scipy.sparse
 
 from drivers import probe
 from drivers.interfaces import ChannelFrame
-from hil.tracking.amplitude import DEFAULT_CENTRE_FREQUENCY_HZ, signal_amplitude
+from hil.tracking.amplitude import DEFAULT_CENTRE_FREQUENCY_HZ
 from hil.tracking.coherent import (
     MATCHED_FRACTIONAL_BANDWIDTH,
     Band,
@@ -299,8 +299,8 @@ class DelayAndSumDetector:
             fx, fz, coherence = self._refine(iq, frame, t, *screened)
             if taken(fx, fz):
                 continue
-            amplitude = signal_amplitude(frame, fx, fz, centre_frequency_hz=cfg.centre_frequency_hz)
-            detections.append(Detection("source", fx, fz, self._score(contrast, coherence), amplitude))
+            # the amplitude is read where the speed fit places it (`with_measured_speed`)
+            detections.append(Detection("source", fx, fz, self._score(contrast, coherence), 0.0))
             contrasts.append(contrast)
             if len(detections) == cfg.max_detections:
                 break
@@ -309,4 +309,4 @@ class DelayAndSumDetector:
         strongest = max(contrasts, default=0.0)
         scored = [dataclasses.replace(d, score=d.score * min(1.0, c / strongest)) if strongest > 0 else d
                   for d, c in zip(detections, contrasts, strict=True)]
-        return with_measured_speed(frame, scored, iq, t.band)
+        return with_measured_speed(frame, scored, iq, t.band, centre_frequency_hz=cfg.centre_frequency_hz)

@@ -34,7 +34,6 @@ import torch
 from drivers.interfaces import ChannelFrame
 from drivers.probe import P4_2V
 from hil.checksums import check_sidecar, sha256_file
-from hil.tracking.amplitude import signal_amplitude
 from hil.tracking.detection import Detection, DetectionLabel
 from hil.tracking.sound_speed import with_measured_speed
 
@@ -98,8 +97,8 @@ class ExportedDetector:
             if label not in (0.0, 1.0) or not 0.0 < score <= 1.0 or axial_m < 0.0:
                 raise ValueError(f"{self.path}: detection {[label, lateral_m, axial_m, score]}: label must be 0 "
                                  "(source) or 1 (artifact), score in 0..1, axial_m >= 0")
-            found.append(Detection(_LABELS[int(label)], lateral_m, axial_m, score,
-                                   signal_amplitude(frame, lateral_m, axial_m)))
+            # the amplitude is read where the speed fit places it (`with_measured_speed`)
+            found.append(Detection(_LABELS[int(label)], lateral_m, axial_m, score, 0.0))
         return with_measured_speed(frame, found, focus_first=True)
 
 

@@ -32,7 +32,7 @@ import numpy.typing as npt
 
 from drivers.interfaces import ChannelFrame
 from drivers.probe import P4_2V
-from hil.tracking.amplitude import DEFAULT_CENTRE_FREQUENCY_HZ
+from hil.tracking.amplitude import DEFAULT_CENTRE_FREQUENCY_HZ, signal_amplitude
 from hil.tracking.coherent import (
     MATCHED_FRACTIONAL_BANDWIDTH,
     Band,
@@ -308,11 +308,17 @@ def place_at_speed(lateral_m: float, axial_m: float, speed_m_s: float, new_speed
 
 def with_measured_speed(frame: ChannelFrame, found: list[Detection], iq: npt.NDArray[np.complex64] | None = None,
                         band: Band | None = None, focus_first: bool = False,
-                        settings: SpeedFitSettings = SPEED_FIT) -> list[Detection]:
-    """Each detection placed at the speed its own arrival times give, with that speed.
+                        settings: SpeedFitSettings = SPEED_FIT,
+                        centre_frequency_hz: float = DEFAULT_CENTRE_FREQUENCY_HZ) -> list[Detection]:
+    """Each detection placed at the speed its own arrival times give, with that speed and the amplitude there.
 
     A detection whose times do not determine a speed keeps the position placed with the frame's
-    assumed speed, and NaN as its speed. `focus_first`: the positions are rough (a program of
+    assumed speed, and NaN as its speed. Every detection's `amplitude` is read here, where it
+    finally lies and at the speed it was placed with (`signal_amplitude`), whatever the detector
+    put there. Why: the selection rule weighs that amplitude, and ranks a detection beyond the
+    aperture's edge (amplitude 0) by its score alone; a fit that moves a detection across the edge
+    must move it across that rule too, or a detection reported inside the aperture competes with
+    the amplitude term of one placed outside. `focus_first`: the positions are rough (a program of
     one's own may place an apex on a waveform's edge rather than its centre): the beamformer
     focuses each one at the assumed speed before the fit, which needs a start within a fraction
     of a cycle.
@@ -331,7 +337,11 @@ def with_measured_speed(frame: ChannelFrame, found: list[Detection], iq: npt.NDA
             x, z = apex.lateral_m, apex.axial_m
         fit = fit_speed(iq, frame, band, x, z, settings)
         if fit is None:
-            out.append(replace(d, sound_speed_m_s=math.nan))
+            out.append(replace(d, sound_speed_m_s=math.nan, amplitude=signal_amplitude(
+                frame, d.lateral_m, d.axial_m, centre_frequency_hz=centre_frequency_hz)))
         else:
-            out.append(replace(d, lateral_m=fit.lateral_m, axial_m=fit.axial_m, sound_speed_m_s=fit.speed_m_s))
+            out.append(replace(d, lateral_m=fit.lateral_m, axial_m=fit.axial_m, sound_speed_m_s=fit.speed_m_s,
+                               amplitude=signal_amplitude(frame, fit.lateral_m, fit.axial_m,
+                                                          sound_speed_m_s=fit.speed_m_s,
+                                                          centre_frequency_hz=centre_frequency_hz)))
     return out

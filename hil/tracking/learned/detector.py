@@ -147,8 +147,8 @@ class LearnedDetector:
             k = int(np.argmax(p[:2]))
             if p[k] < self.min_probability:
                 continue
-            x, z = w.apex.lateral_m, w.apex.axial_m
-            found.append(Detection(_LABELS[k], x, z, float(p[k]), signal_amplitude(frame, x, z)))
+            # the amplitude is read where the speed fit places it (`with_measured_speed`)
+            found.append(Detection(_LABELS[k], w.apex.lateral_m, w.apex.axial_m, float(p[k]), 0.0))
         found.sort(key=lambda d: -d.score)
         return with_measured_speed(frame, found[: self.max_detections], iq, placement_band(frame),
                                    settings=self.detector_config.speed_fit)
