@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
@@ -28,8 +28,13 @@ def header(t_ns: int, frame_id: str) -> dict[str, Any]:
 
 
 def transform_stamped(t_ns: int, parent: str, child: str, transform: RigidTransform) -> dict[str, Any]:
-    tx, ty, tz = (float(v) for v in transform.translation_m)
-    qx, qy, qz, qw = (float(v) for v in transform.quaternion_xyzw())
+    return _transform_stamped(t_ns, parent, child, transform.translation_m, transform.quaternion_xyzw())
+
+
+def _transform_stamped(t_ns: int, parent: str, child: str, translation_m: Iterable[float],
+                       quaternion_xyzw: Iterable[float]) -> dict[str, Any]:
+    tx, ty, tz = (float(v) for v in translation_m)
+    qx, qy, qz, qw = (float(v) for v in quaternion_xyzw)
     return {
         "header": header(t_ns, parent),
         "child_frame_id": child,
@@ -50,16 +55,8 @@ def tf_tool_tips(samples: Sequence[PoseSample]) -> list[dict[str, Any]]:
     if not samples:
         return []
     quats = quaternions_xyzw_from_rotation_vectors([s.pose[3:6] for s in samples])
-    out = []
-    for s, (qx, qy, qz, qw) in zip(samples, quats.tolist(), strict=True):
-        tx, ty, tz = (float(v) for v in s.pose.position_m)
-        out.append({"transforms": [{
-            "header": header(s.t_ns, BASE_FRAME),
-            "child_frame_id": TOOL_TIP_FRAME,
-            "transform": {"translation": {"x": tx, "y": ty, "z": tz},
-                          "rotation": {"x": qx, "y": qy, "z": qz, "w": qw}},
-        }]})
-    return out
+    return [{"transforms": [_transform_stamped(s.t_ns, BASE_FRAME, TOOL_TIP_FRAME, s.pose.position_m, q)]}
+            for s, q in zip(samples, quats.tolist(), strict=True)]
 
 
 def tf_static_probe(t_ns: int, probe_in_base: RigidTransform) -> dict[str, Any]:

@@ -336,12 +336,10 @@ def with_measured_speed(frame: ChannelFrame, found: list[Detection], iq: npt.NDA
             apex = fine_apex(iq, frame, band, x, z)
             x, z = apex.lateral_m, apex.axial_m
         fit = fit_speed(iq, frame, band, x, z, settings)
-        if fit is None:
-            out.append(replace(d, sound_speed_m_s=math.nan, amplitude=signal_amplitude(
-                frame, d.lateral_m, d.axial_m, centre_frequency_hz=centre_frequency_hz)))
-        else:
-            out.append(replace(d, lateral_m=fit.lateral_m, axial_m=fit.axial_m, sound_speed_m_s=fit.speed_m_s,
-                               amplitude=signal_amplitude(frame, fit.lateral_m, fit.axial_m,
-                                                          sound_speed_m_s=fit.speed_m_s,
-                                                          centre_frequency_hz=centre_frequency_hz)))
+        placed = (replace(d, sound_speed_m_s=math.nan) if fit is None else
+                  replace(d, lateral_m=fit.lateral_m, axial_m=fit.axial_m, sound_speed_m_s=fit.speed_m_s))
+        amplitude = signal_amplitude(frame, placed.lateral_m, placed.axial_m,
+                                     sound_speed_m_s=None if fit is None else fit.speed_m_s,
+                                     centre_frequency_hz=centre_frequency_hz)
+        out.append(replace(placed, amplitude=amplitude))
     return out
