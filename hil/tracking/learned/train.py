@@ -71,7 +71,7 @@ class TrainConfig:
     crop_samples: int | None = 512    # train on time crops holding the labels (half the cost); None: whole
     init_weights: Path | None = None  # fine-tune: start from this weights file's network
     # the network's shape: `ModelConfig.head_width` (the temporal part, its cost goes as width^2) and
-    # `ModelConfig.widths` (both convolutions across elements); None: 128 and 32, or a fine-tune's parent's
+    # `ModelConfig.widths` (both convolutions across elements); None: ModelConfig's, or a fine-tune's parent's
     width: int | None = None
     lateral_width: int | None = None
     extra_data: tuple[Path, ...] = ()  # more datasets (`hil train --data` repeated): recorded or simulated
@@ -332,10 +332,13 @@ def train(tc: TrainConfig, progress: Callable[[int, int, float], None] | None = 
                                  f"a fine-tune keeps its parent's shape (leave {option} out)")
     else:
         variant = variant or "amplitude_aware"
-        lateral = 32 if tc.lateral_width is None else tc.lateral_width
+        shape: dict[str, Any] = {}                 # what is not asked for keeps ModelConfig's default
+        if tc.width is not None:
+            shape["head_width"] = tc.width
+        if tc.lateral_width is not None:
+            shape["widths"] = (tc.lateral_width, tc.lateral_width)
         cfg = ModelConfig(n_channels=first.channel_data.shape[2], n_samples=first.channel_data.shape[1],
-                          fs_hz=first.fs_hz, pitch_m=first.element_pitch_m, variant=variant,
-                          head_width=128 if tc.width is None else tc.width, widths=(lateral, lateral))
+                          fs_hz=first.fs_hz, pitch_m=first.element_pitch_m, variant=variant, **shape)
     offsets = np.cumsum([0] + [s.n_frames for s in shards])
     net = PANet(cfg)
     if tc.init_weights is not None:
