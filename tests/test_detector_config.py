@@ -17,7 +17,9 @@ from hil.tracking.learned.detector_config import (
     DetectorConfig,
     FeatureSettings,
     PlacementSettings,
+    rewrite_speed_fit,
 )
+from hil.tracking.learned.train import main as train_main
 from hil.tracking.learned.waveforms import FEATURES, PLACE, SCALE, SEARCH
 from hil.tracking.sound_speed import SPEED_FIT
 
@@ -65,7 +67,9 @@ def test_another_version_is_refused(tmp_path: Path) -> None:
     def edit(payload: dict[str, Any]) -> None:
         payload[CONFIG_KEY]["version"] = DETECTOR_CONFIG.version + 1
 
-    with pytest.raises(ValueError, match=r"version 2, digest [0-9a-f]{64} is not this code's version 1"):
+    found, expected = DETECTOR_CONFIG.version + 1, DETECTOR_CONFIG.version
+    pattern = rf"version {found}, digest [0-9a-f]{{64}} is not this code's version {expected}"
+    with pytest.raises(ValueError, match=pattern):
         LearnedDetector(_rewrite(tmp_path, edit), precision="float32")
 
 
@@ -91,3 +95,39 @@ def test_every_setting_is_in_the_digest() -> None:
     assert base not in digests and len(digests) == len(variants)
     with pytest.raises(dataclasses.FrozenInstanceError):
         DETECTOR_CONFIG.placement.walk_m = 1.0  # type: ignore[misc]
+
+
+def _old_speed_fit(payload: dict[str, Any]) -> None:
+    """The file as an earlier speed fit left it: that config's settings, version 1."""
+    settings = DetectorConfig(version=1, speed_fit=dataclasses.replace(SPEED_FIT, leading_switch_m_s=99.0))
+    payload[CONFIG_KEY] = settings.saved()
+
+
+def test_a_speed_fit_change_alone_is_written_into_the_file_and_it_loads(tmp_path: Path) -> None:
+    """The head's fit never reads the speed fit: the weights and head stay, the config becomes this code's."""
+    path = _rewrite(tmp_path, _old_speed_fit)
+    with pytest.raises(ValueError, match="version 1"):
+        LearnedDetector(path, precision="float32")
+    before = torch.load(path, map_location="cpu", weights_only=True)
+    train_main(["--speed-fit-only", "--out", str(path)])
+    after = torch.load(path, map_location="cpu", weights_only=True)
+    assert after[CONFIG_KEY] == DETECTOR_CONFIG.saved()
+    assert after["waveform_head"] == before["waveform_head"]
+    assert all(torch.equal(after["state_dict"][k], v) for k, v in before["state_dict"].items())
+    assert LearnedDetector(path, precision="float32").head is not None        # its new .sha256 matches too
+
+
+def test_a_file_whose_placement_differs_is_not_rewritten(tmp_path: Path) -> None:
+    """Where a setting the head reads differs, only a refit will do: the error names the section."""
+    def edit(payload: dict[str, Any]) -> None:
+        payload[CONFIG_KEY] = DetectorConfig(
+            placement=dataclasses.replace(PlacementSettings(), walk_m=3e-3)).saved()
+    path = _rewrite(tmp_path, edit)
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    original = path.read_bytes()
+    with pytest.raises(ValueError, match=r"placement settings are not this code's.*--head-only"):
+        rewrite_speed_fit(path, payload)
+    with pytest.raises(SystemExit) as exit_info:
+        train_main(["--speed-fit-only", "--out", str(path)])
+    assert exit_info.value.code == 2
+    assert path.read_bytes() == original

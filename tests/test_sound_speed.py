@@ -7,6 +7,7 @@ arrival times alone.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -21,9 +22,9 @@ from hil.config import ConfigError, TrackingSpec, load_protocol
 from hil.tracking.coherent import baseband, matched_band
 from hil.tracking.das import DelayAndSumDetector
 from hil.tracking.detection import Detection
-from hil.tracking.sound_speed import fit_speed, place_at_speed
+from hil.tracking.sound_speed import SPEED_FIT, fit_speed, place_at_speed
 from hil.tracking.tracker import Tracker
-from sim_backends.acoustics import ProbeGeometry, Sphere, render_frame
+from sim_backends.acoustics import ProbeGeometry, ReflectionArtifact, Sphere, render_frame
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTOCOL = ROOT / "protocols" / "lateral_sweep.yaml"
@@ -96,6 +97,71 @@ def test_a_shallow_source_far_outside_is_fitted_from_its_placement_at_the_header
     assert fit is not None
     assert abs(fit.speed_m_s - medium) < 1.0
     assert math.hypot(fit.lateral_m - x, fit.axial_m - z) < 0.1e-3
+
+
+FULL_ONLY = dataclasses.replace(SPEED_FIT, leading_switch_m_s=math.inf)
+LEADING_ONLY = dataclasses.replace(SPEED_FIT, leading_switch_m_s=-1.0)
+
+
+def _fits(absorbers: list, medium: float, apex_m: tuple[float, float], snr_db: float | None, seed: int) -> tuple:
+    """(full window only, leading part only, the default choice) for a rendered frame, each from the apex at 1540."""
+    data = render_frame(GEOMETRY, absorbers, medium, snr_db, np.random.default_rng(seed))
+    frame = ChannelFrame(data, GEOMETRY.fs_hz, ASSUMED, GEOMETRY.pitch_m, 0.0, seed, seed, 0)
+    band = matched_band(frame.n_samples, frame.fs_hz, 2.7e6, 0.74)
+    iq = baseband(frame, band)
+    x0, z0 = _apex_at_assumed_speed(medium, *apex_m)
+    return tuple(fit_speed(iq, frame, band, x0, z0, s) for s in (FULL_ONLY, LEADING_ONLY, SPEED_FIT))
+
+
+OVERLAPPED_SCENES = [   # medium m/s, source (lateral, axial, diameter) mm, reflector (lateral, axial) mm, amplitudes
+    (1464.0, (-61.9, 47.2, 1.72), (-62.17, 41.98), (1.02, 0.98)),    # a bright reflector 5 mm above
+    (1530.0, (66.7, 79.2, 1.61), (60.72, 77.27), (1.05, 0.32)),
+    (1452.0, (-63.1, 65.4, 1.82), (-56.99, 64.11), (0.79, 0.34)),
+]
+
+
+def test_a_reflection_overlapping_a_source_far_outside_is_read_from_the_leading_part():
+    """Three Table I scenes the full window alone got 20-60 m/s and 2-6 mm wrong (misses of the dev seed).
+
+    The reflection arrives 0.3-1 us behind the source on every element, inside the window, and
+    bends the phases smoothly; the leading part of the window reads the source alone. Noiseless
+    and at -4 dB channel SNR (3 draws), measured: the full window 17.6-59.7 m/s off in all 12
+    draws; the default within 4.7 m/s and 0.42 mm in 9 of them, 9.9-17.6 m/s in the other three
+    (in one, a -4 dB draw brought the two readings within the switch's 20 m/s and the full one
+    stayed) and never further off than the full window. Bounds: 8 m/s and 0.6 mm in at least 8
+    of 12 (one draw of margin); the full window over 15 m/s off in every draw.
+    """
+    good = 0
+    for medium, source_mm, reflector_mm, amplitudes in OVERLAPPED_SCENES:
+        x, z, diameter = (v * 1e-3 for v in source_mm)
+        source = Sphere(x, z, diameter, amplitudes[0])
+        reflection = ReflectionArtifact.from_reflector(source, reflector_mm[0] * 1e-3, reflector_mm[1] * 1e-3,
+                                                       amplitudes[1])
+        for snr_db, seed in [(None, 0), (-4.0, 1), (-4.0, 2), (-4.0, 3)]:
+            full, _, chosen = _fits([source, reflection], medium, (x, z), snr_db, seed)
+            assert full is not None and chosen is not None
+            assert abs(full.speed_m_s - medium) > 15.0
+            assert abs(chosen.speed_m_s - medium) <= abs(full.speed_m_s - medium) + 1.0
+            good += abs(chosen.speed_m_s - medium) < 8.0 and math.hypot(chosen.lateral_m - x,
+                                                                         chosen.axial_m - z) < 0.6e-3
+    assert good >= 8
+
+
+@pytest.mark.parametrize("lateral_mm", [-15.0, 5.0, 15.0])
+def test_a_tip_lit_along_3_mm_is_read_over_the_full_window(lateral_mm):
+    """The bench's tip: four 1 mm spheres along 3 mm of a tool pointing down, one waveform 2 us long.
+
+    A window cut through it reads 12-19 m/s slow (its spread varies across the array), so the
+    leading part must not be taken where it agrees with the full window within the switch's 20 m/s.
+    Measured: full within 3 m/s, leading 12-19 m/s slow; the bounds are 5 m/s and 10 m/s.
+    """
+    x = lateral_mm * 1e-3
+    tip = [Sphere(x, z, 1.0e-3, 1.0) for z in (40e-3, 39e-3, 38e-3, 37e-3)]
+    full, leading, chosen = _fits(tip, 1482.0, (x, 38.5e-3), 0.0, 0)
+    assert full is not None and leading is not None and chosen is not None
+    assert chosen == full
+    assert abs(full.speed_m_s - 1482.0) < 5.0
+    assert leading.speed_m_s < 1482.0 - 10.0
 
 
 def test_placing_at_another_speed_keeps_the_arrival_times():

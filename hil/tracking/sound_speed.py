@@ -17,6 +17,17 @@ The times read are then fitted with the parabola (weighted least squares in t^2,
 three coefficients), and read again along the fitted curve, `iterations` times in all. Weights
 are the elements' coherent energy, so dead or saturated elements and those the waveform does not
 reach count for little.
+
+Why a second, leading reading: a reflection arrives later than its source on every element (its
+path, source to reflector to element, is never shorter than the direct one), and one that
+arrives within the window blends into the elements' phases. Its delay behind the source varies
+across the array, so the blend bends the times smoothly, which the fit reads as curvature: far
+outside the aperture, where the curvature is a fraction of a cycle, 20-80 m/s off and the apex
+2-5 mm away, with a small rms that no robust weighting flags. The window's leading part holds
+the source's onset before the reflection's. That part alone is no better in general: a tip lit
+along 3 mm of its length is one waveform whose spread varies across the array, and a window cut
+through it reads 10-14 m/s slow on the bench's tip. So both are read, and the leading one is
+taken only where the two disagree by more than `leading_switch_m_s`.
 """
 
 from __future__ import annotations
@@ -58,6 +69,10 @@ class SpeedFitSettings:
 
     iterations: int = 3                # readings of the arrival times, each followed by a parabola fit
     half_window_s: float = 1.2e-6      # each element's samples about its modelled arrival
+    # the leading reading: the stack's common delay over +-the first, each element's phase over
+    # the first to the second (samples before the modelled arrival)
+    leading_window_s: tuple[float, float] = (1.6e-6, 0.5e-6)
+    leading_switch_m_s: float = 20.0   # the leading reading is taken where it differs from the full one by more
     max_rms_cycles: float = 0.125      # a fit whose times scatter more than this (carrier cycles) did not lock on
     tukey_c: float = 4.685             # the biweight's cut-off, in robust standard deviations
 
@@ -91,14 +106,28 @@ def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, la
     bends little, and a linear step from the assumed speed overshoots by a cycle or more, where
     the carrier's phase no longer tells one cycle from the next; the parabola reproduces the times
     that were read whatever the start, so the second reading is already within a fraction of a cycle.
+    This runs twice, over the full window and over its leading part, and the full one is returned
+    unless they differ by more than `settings.leading_switch_m_s` (the module's docstring says why).
 
     None when the arrival times do not determine a speed in `SPEED_RANGE_M_S` (too few elements
     reached, or times that scatter about every parabola).
     """
     check_baseband(iq, frame.n_samples, frame.n_channels)
+    half = max(2, math.ceil(settings.half_window_s * frame.fs_hz))
+    full = _fit(iq, frame, band, lateral_m, axial_m, settings, half, half)
+    lead_half = max(2, math.ceil(settings.leading_window_s[0] * frame.fs_hz))
+    lead_last = min(-round(settings.leading_window_s[1] * frame.fs_hz), lead_half - 2)
+    leading = _fit(iq, frame, band, lateral_m, axial_m, settings, lead_half, lead_last)
+    if full is None or leading is None:
+        return leading if full is None else full
+    return leading if abs(leading.speed_m_s - full.speed_m_s) > settings.leading_switch_m_s else full
+
+
+def _fit(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, lateral_m: float, axial_m: float,
+         settings: SpeedFitSettings, half: int, last: int) -> SpeedFit | None:
+    """One reading: the common delay over +-`half` samples, each element's phase over -`half`..`last`."""
     xe = element_lateral_m(frame).astype(np.float64)
     fc = band.carrier_bin * frame.fs_hz / band.n_samples
-    half = max(2, math.ceil(settings.half_window_s * frame.fs_hz))
     # t^2 = a x_i^2 + b x_i + k, solved on scaled units (x in half-apertures, t in microseconds):
     # in metres and seconds the normal equations' condition number is near float64's limit
     length_m = max(float(np.abs(xe).max()), 1e-6)
@@ -107,7 +136,7 @@ def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, la
         np.ascontiguousarray(iq).reshape(-1), frame.n_samples, frame.n_channels, PHASE_TABLE,
         np.float32(turns_per_sample(band)), frame.fs_hz, frame.t0_s * frame.fs_hz,
         fc, xe, length_m, lateral_m, max(axial_m, 1e-3), frame.sound_speed_m_s, half, settings.iterations,
-        settings.tukey_c, 0.9 * lo, 1.1 * hi)
+        settings.tukey_c, 0.9 * lo, 1.1 * hi, last)
     if not ok:
         return None
     # the variance of a (= slowness^2) from the times' scatter about the fitted parabola
@@ -121,7 +150,7 @@ def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, la
 @numba.njit(cache=True, nogil=True)
 def _fit_loop(flat: Any, n_samples: int, n_channels: int, phase: Any, turns_per_sample: Any, fs_hz: float,
               t0_samples: float, fc_hz: float, xe: Any, length_m: float, x: float, z: float, c: float, half: int,
-              iterations: int, tukey_c: float, c_min: float, c_max: float
+              iterations: int, tukey_c: float, c_min: float, c_max: float, last: int
               ) -> tuple[bool, float, float, float, float, float, float]:
     """`fit_speed`'s readings and parabola fits, compiled: (ok, x, z, c, a (s^2/m^2), rms (s), inv(normal)[0, 0]).
 
@@ -163,7 +192,7 @@ def _fit_loop(flat: Any, n_samples: int, n_channels: int, phase: Any, turns_per_
         peak = 0.0
         for i in range(n):
             g = 0j
-            for k in range(k_taps):
+            for k in range(half + last + 1):            # taps -half .. last
                 g += stack[k].conjugate() * aligned[k, i]
             w[i] = g.real ** 2 + g.imag ** 2
             peak = max(peak, w[i])

@@ -6,6 +6,9 @@ scaling) silently changes what the shipped head reads. The weights file carries 
 head was fitted under (`detector_config`: version, digest, settings), and the detector refuses a
 file whose config is not this code's (`check_saved`), naming both digests. Changing a setting
 means bumping `VERSION` or refitting the head (`python -m hil.tracking.learned.train --head-only`).
+The speed fit acts after the head, and the head's fit never reads it: a change to `speed_fit`
+alone is written into a file by `rewrite_speed_fit` (`train --speed-fit-only`), which refuses a
+file whose other settings are not this code's.
 """
 
 from __future__ import annotations
@@ -28,9 +31,10 @@ __all__ = [
     "HeadFitSettings",
     "PlacementSettings",
     "check_saved",
+    "rewrite_speed_fit",
 ]
 
-VERSION = 1
+VERSION = 2      # 2: the speed fit's leading reading
 CONFIG_KEY = "detector_config"      # the weights file's key
 
 FEATURE_NAMES = (
@@ -144,3 +148,24 @@ def check_saved(path: Path, saved: object, expected: DetectorConfig = DETECTOR_C
                          f"version {expected.version}, digest {want}: the waveform head was fitted under other "
                          "placement or feature settings; refit it "
                          "(python -m hil.tracking.learned.train --head-only --out <file>)")
+
+
+def rewrite_speed_fit(path: Path, payload: dict[str, Any], expected: DetectorConfig = DETECTOR_CONFIG) -> None:
+    """Put `expected`'s config into a weights file's payload (in place) where only the speed fit differs.
+
+    Why this is not a refit in disguise: the head is fitted on the network's peaks, the placement
+    and the features (`head_fit.fit_head`), none of which reads the speed fit, so a refit under the
+    new speed fit would give the same head. Any other section that differs raises ValueError,
+    naming it: there the head must be refitted.
+    """
+    saved = payload.get(CONFIG_KEY)
+    if not isinstance(saved, dict) or not isinstance(saved.get("settings"), dict):
+        raise ValueError(f"{path}: no {CONFIG_KEY}: refit its head (python -m hil.tracking.learned.train "
+                         "--head-only --out <file>)")
+    want = expected.settings()
+    differing = sorted(k for k in set(want) | set(saved["settings"])
+                       if k not in ("version", "speed_fit") and saved["settings"].get(k) != want.get(k))
+    if differing:
+        raise ValueError(f"{path}: its {', '.join(differing)} settings are not this code's; the head reads them: "
+                         "refit it (python -m hil.tracking.learned.train --head-only --out <file>)")
+    payload[CONFIG_KEY] = expected.saved()
