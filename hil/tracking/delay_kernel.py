@@ -11,17 +11,39 @@ without the temporaries. Compiled once per machine (`cache=True` keeps it beside
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Callable
+from typing import Any, cast
 
 import numba
 import numpy as np
 import numpy.typing as npt
+from numba import types
+from numba.extending import intrinsic
 
 __all__ = ["PHASE_TABLE", "check_baseband", "delayed_baseband", "delayed_loop"]
 
 # one carrier turn in 4096 steps (0.09 degree): the phase of a delay is looked up, not computed
 PHASE_TABLE = np.exp(1j * (2 * np.pi * np.arange(4096) / 4096)).astype(np.complex64)
 PHASE_TABLE.setflags(write=False)
+
+
+@intrinsic
+def _fma_intrinsic(typingctx: Any, a: Any, b: Any, c: Any) -> Any:
+    """a * b + c rounded once, in float32: the instruction numpy's complex64 multiply is built of.
+
+    Why an intrinsic: numba has no fma, and forming it in float64 (exact product, then rounded)
+    cost a third of the loop's time.
+    """
+    signature = types.float32(types.float32, types.float32, types.float32)
+
+    def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
+        return builder.fma(*args)
+
+    return signature, codegen
+
+
+# the name compiled code calls it by, with the arguments it takes there: (a, b, c)
+_fused_multiply_add = cast(Callable[[Any, Any, Any], Any], _fma_intrinsic)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -43,11 +65,11 @@ def delayed_loop(flat: Any, delays: Any, n_samples: int, n_channels: int, elemen
             value = a + (flat[idx + n_channels] - a) * frac
             if carrier:
                 turn = phase[np.int32(s * turns_per_sample) & mask]
-                # the product as numpy's complex64 multiply forms it, a fused multiply-add per part
-                # (exact in float64, then rounded once): numpy's bits (tests/test_compiled_kernels.py)
+                # the product as numpy's complex64 multiply forms it, a fused multiply-add per part:
+                # numpy's bits (tests/test_compiled_kernels.py)
                 vr, vi, tr, ti = value.real, value.imag, turn.real, turn.imag
-                value = np.complex64(complex(np.float32(np.float64(vr) * tr - np.float64(vi * ti)),
-                                             np.float32(np.float64(vr) * ti + np.float64(vi * tr))))
+                value = np.complex64(complex(_fused_multiply_add(vr, tr, -(vi * ti)),
+                                             _fused_multiply_add(vr, ti, vi * tr)))
             out[p, j] = value
 
 
