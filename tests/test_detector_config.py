@@ -17,7 +17,8 @@ from hil.tracking.learned.detector_config import (
     DetectorConfig,
     FeatureSettings,
     PlacementSettings,
-    rewrite_speed_fit,
+    SecondLookSettings,
+    rewrite_after_head,
 )
 from hil.tracking.learned.train import main as train_main
 from hil.tracking.learned.waveforms import FEATURES, PLACE, SCALE, SEARCH
@@ -90,6 +91,7 @@ def test_every_setting_is_in_the_digest() -> None:
         DetectorConfig(placement=dataclasses.replace(PlacementSettings(), companion_axial_m=(-8e-3, 1e-3))),
         DetectorConfig(speed_fit=dataclasses.replace(SPEED_FIT, tukey_c=4.0)),
         DetectorConfig(search=dataclasses.replace(DETECTOR_CONFIG.search, radial_m=2.5e-3)),
+        DetectorConfig(second_look=SecondLookSettings(threshold=0.15)),
     ]
     digests = {v.digest() for v in variants}
     assert base not in digests and len(digests) == len(variants)
@@ -103,13 +105,22 @@ def _old_speed_fit(payload: dict[str, Any]) -> None:
     payload[CONFIG_KEY] = settings.saved()
 
 
-def test_a_speed_fit_change_alone_is_written_into_the_file_and_it_loads(tmp_path: Path) -> None:
-    """The head's fit never reads the speed fit: the weights and head stay, the config becomes this code's."""
-    path = _rewrite(tmp_path, _old_speed_fit)
-    with pytest.raises(ValueError, match="version 1"):
+def _no_second_look(payload: dict[str, Any]) -> None:
+    """The file as version 2 left it: the speed fit as today's, no second look."""
+    settings = DetectorConfig(version=2).settings()
+    del settings["second_look"]
+    payload[CONFIG_KEY] = {"version": 2, "digest": "", "settings": settings}
+
+
+@pytest.mark.parametrize("edit", [_old_speed_fit, _no_second_look])
+def test_a_change_after_the_head_alone_is_written_into_the_file_and_it_loads(tmp_path: Path, edit: Any) -> None:
+    """The head's fit reads neither the speed fit nor the second look: the weights and head stay, the
+    config becomes this code's."""
+    path = _rewrite(tmp_path, edit)
+    with pytest.raises(ValueError, match=r"version [12]"):
         LearnedDetector(path, precision="float32")
     before = torch.load(path, map_location="cpu", weights_only=True)
-    train_main(["--speed-fit-only", "--out", str(path)])
+    train_main(["--after-head-only", "--out", str(path)])
     after = torch.load(path, map_location="cpu", weights_only=True)
     assert after[CONFIG_KEY] == DETECTOR_CONFIG.saved()
     assert after["waveform_head"] == before["waveform_head"]
@@ -126,8 +137,8 @@ def test_a_file_whose_placement_differs_is_not_rewritten(tmp_path: Path) -> None
     payload = torch.load(path, map_location="cpu", weights_only=True)
     original = path.read_bytes()
     with pytest.raises(ValueError, match=r"placement settings are not this code's.*--head-only"):
-        rewrite_speed_fit(path, payload)
+        rewrite_after_head(path, payload)
     with pytest.raises(SystemExit) as exit_info:
-        train_main(["--speed-fit-only", "--out", str(path)])
+        train_main(["--after-head-only", "--out", str(path)])
     assert exit_info.value.code == 2
     assert path.read_bytes() == original

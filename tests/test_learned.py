@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -36,6 +37,7 @@ from hil.tracking.learned.dataset import (
     write_dataset,
 )
 from hil.tracking.learned.detector import MODELS_DIR, LearnedDetector, ProximalRule
+from hil.tracking.learned.detector_config import DETECTOR_CONFIG, SecondLookSettings
 from hil.tracking.learned.head_fit import HEAD_HARD_FRAMES, _targets, fit_head, hard_pair
 from hil.tracking.learned.model import (
     InferencePlan,
@@ -206,6 +208,47 @@ def test_detections_on_fixed_frames_are_stable_and_on_the_tip() -> None:
         tip = select_tip(first, SelectionSpec())
         assert tip is not None and tip.score > 0.5
         assert abs(tip.lateral_m - x) < 0.3e-3 and abs(tip.axial_m - z) < 0.3e-3
+
+
+def _without_second_look(det: LearnedDetector) -> LearnedDetector:
+    """`det` with the second look at the detector's own threshold: it then finds nothing the first did not."""
+    det.detector_config = dataclasses.replace(DETECTOR_CONFIG, second_look=SecondLookSettings(det.threshold))
+    return det
+
+
+def test_a_frame_without_a_source_gets_a_second_look_at_weaker_peaks() -> None:
+    """A Table I source of the dev seed (frame 594): 52 mm beyond the array's axis at 21 mm depth, in a
+    1590 m/s medium, a reflection 5 mm beside it, -3.9 dB channel SNR. The network's peak there stays
+    under 0.2 and the first look finds nothing; at the second look's 0.1 the head places and labels
+    it. Measured over noise draws 0-7: 0.45-0.95 mm from the source with the second look, no source
+    in any without; bounds: 1.0 mm in each of draws 0-3 (measured at most 0.72)."""
+    g = ProbeGeometry()
+    source = Sphere(52.4e-3, 20.6e-3, 0.914e-3, 1.054)
+    reflection = ReflectionArtifact(47.80e-3, 21.75e-3, 4.742e-3, 0.914e-3, 0.306)
+    with_it = LearnedDetector(SHIPPED, precision="float32")
+    without = _without_second_look(LearnedDetector(SHIPPED, precision="float32"))
+    for seed in range(4):
+        samples = render_frame(g, [source, reflection], 1590.0, -3.92, np.random.default_rng(seed))
+        frame = ChannelFrame(samples, g.fs_hz, 1540.0, g.pitch_m, 0.0, seed, seed, 0)
+        assert not [d for d in without.detect(frame) if d.label == "source"]
+        found = [d for d in with_it.detect(frame) if d.label == "source"]
+        assert found and min(math.hypot(d.lateral_m - source.lateral_m, d.axial_m - source.axial_m)
+                             for d in found) < 1.0e-3
+
+
+def test_the_second_look_leaves_a_frame_with_a_source_as_the_first_look_found_it() -> None:
+    """40 Table I frames: wherever the first look labels a waveform a source, the detections are its,
+    bit for bit; the second look runs only in the others."""
+    shard = render_shard(ProbeGeometry(), "amplitude_aware", 4242, 1, 40, assumed_sound_speed_m_s=1540.0)
+    with_it = LearnedDetector(SHIPPED, precision="float32")
+    without = _without_second_look(LearnedDetector(SHIPPED, precision="float32"))
+    with_source = 0
+    for f in range(shard.n_frames):
+        first = without.detect(shard.frame(f))
+        if any(d.label == "source" for d in first):
+            with_source += 1
+            assert with_it.detect(shard.frame(f)) == first
+    assert with_source >= 30
 
 
 def test_the_network_in_bfloat16_finds_what_it_finds_in_float32() -> None:

@@ -129,7 +129,14 @@ class LearnedDetector:
         if self._side is not None:
             iq = self._side.submit(baseband, frame, placement_band(frame))   # FFTs release the GIL
             out, found = self.network(frame)
-            return self._detect_with_head(frame, found, out, iq.result() if found else None)
+            detections = self._detect_with_head(frame, found, out, iq.result() if found else None)
+            if any(d.label == "source" for d in detections):
+                return detections
+            # no source: a second look at the network's weaker peaks (`SecondLookSettings` says why)
+            weaker = decode(out, frame.sound_speed_m_s, self.config, self.detector_config.second_look.threshold,
+                            self.max_peaks)
+            again = self._detect_with_head(frame, weaker, out, iq.result()) if weaker else []
+            return again if any(d.label == "source" for d in again) else detections
         out, found = self.network(frame)
         return [
             Detection(_LABELS[d.cls], d.lateral_m, d.axial_m, min(max(d.score, 0.0), 1.0),

@@ -6,9 +6,9 @@ scaling) silently changes what the shipped head reads. The weights file carries 
 head was fitted under (`detector_config`: version, digest, settings), and the detector refuses a
 file whose config is not this code's (`check_saved`), naming both digests. Changing a setting
 means bumping `VERSION` or refitting the head (`python -m hil.tracking.learned.train --head-only`).
-The speed fit acts after the head, and the head's fit never reads it: a change to `speed_fit`
-alone is written into a file by `rewrite_speed_fit` (`train --speed-fit-only`), which refuses a
-file whose other settings are not this code's.
+The speed fit and the second look act after the head, and the head's fit never reads them: a
+change to those alone (`AFTER_HEAD`) is written into a file by `rewrite_after_head`
+(`train --after-head-only`), which refuses a file whose other settings are not this code's.
 """
 
 from __future__ import annotations
@@ -30,12 +30,14 @@ __all__ = [
     "FeatureSettings",
     "HeadFitSettings",
     "PlacementSettings",
+    "SecondLookSettings",
     "check_saved",
-    "rewrite_speed_fit",
+    "rewrite_after_head",
 ]
 
-VERSION = 2      # 2: the speed fit's leading reading
+VERSION = 3      # 2: the speed fit's leading reading; 3: the second look
 CONFIG_KEY = "detector_config"      # the weights file's key
+AFTER_HEAD = ("speed_fit", "second_look")   # the sections the head's fit never reads
 
 FEATURE_NAMES = (
     "source_evidence", "artifact_evidence", "coherence", "relative_strength", "log_relative_strength",
@@ -97,6 +99,21 @@ class HeadFitSettings:
 
 
 @dataclass(frozen=True)
+class SecondLookSettings:
+    """A frame in which the head calls no waveform a source is decoded again, at a lower network threshold.
+
+    Why: a source far beyond the array's edge, at a steep angle, reaches the elements faintly and
+    its network peak can stay under the detector's threshold, while the placement and the head,
+    handed that peak, place and label it as surely as any. Why only there: a lower threshold in
+    every frame lets weak peaks (lobes, reflections' flanks) into every frame's placement, which
+    costs more sources than it finds. The head's fit never reads this: it is fitted on the first
+    look's peaks (`head_fit`).
+    """
+
+    threshold: float = 0.1             # the network's peak probability, against the detector's own threshold
+
+
+@dataclass(frozen=True)
 class DetectorConfig:
     version: int = VERSION
     search: ApexSearch = field(default_factory=ApexSearch)
@@ -104,6 +121,7 @@ class DetectorConfig:
     features: FeatureSettings = field(default_factory=FeatureSettings)
     speed_fit: SpeedFitSettings = SPEED_FIT
     head_fit: HeadFitSettings = field(default_factory=HeadFitSettings)
+    second_look: SecondLookSettings = field(default_factory=SecondLookSettings)
 
     def settings(self) -> dict[str, Any]:
         """Every field as plain JSON values (tuples as lists): what the weights file stores."""
@@ -150,13 +168,13 @@ def check_saved(path: Path, saved: object, expected: DetectorConfig = DETECTOR_C
                          "(python -m hil.tracking.learned.train --head-only --out <file>)")
 
 
-def rewrite_speed_fit(path: Path, payload: dict[str, Any], expected: DetectorConfig = DETECTOR_CONFIG) -> None:
-    """Put `expected`'s config into a weights file's payload (in place) where only the speed fit differs.
+def rewrite_after_head(path: Path, payload: dict[str, Any], expected: DetectorConfig = DETECTOR_CONFIG) -> None:
+    """Put `expected`'s config into a weights file's payload (in place) where only `AFTER_HEAD` sections differ.
 
-    Why this is not a refit in disguise: the head is fitted on the network's peaks, the placement
-    and the features (`head_fit.fit_head`), none of which reads the speed fit, so a refit under the
-    new speed fit would give the same head. Any other section that differs raises ValueError,
-    naming it: there the head must be refitted.
+    Why this is not a refit in disguise: the head is fitted on the network's first-look peaks, the
+    placement and the features (`head_fit.fit_head`), none of which reads the speed fit or the
+    second look, so a refit under the new settings would give the same head. Any other section
+    that differs raises ValueError, naming it: there the head must be refitted.
     """
     saved = payload.get(CONFIG_KEY)
     if not isinstance(saved, dict) or not isinstance(saved.get("settings"), dict):
@@ -164,7 +182,7 @@ def rewrite_speed_fit(path: Path, payload: dict[str, Any], expected: DetectorCon
                          "--head-only --out <file>)")
     want = expected.settings()
     differing = sorted(k for k in set(want) | set(saved["settings"])
-                       if k not in ("version", "speed_fit") and saved["settings"].get(k) != want.get(k))
+                       if k not in ("version", *AFTER_HEAD) and saved["settings"].get(k) != want.get(k))
     if differing:
         raise ValueError(f"{path}: its {', '.join(differing)} settings are not this code's; the head reads them: "
                          "refit it (python -m hil.tracking.learned.train --head-only --out <file>)")

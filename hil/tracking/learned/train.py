@@ -48,7 +48,7 @@ from torch import nn
 
 from hil.checksums import sha256_file
 from hil.tracking.learned.dataset import Shard, iter_shards, load_manifest
-from hil.tracking.learned.detector_config import CONFIG_KEY, rewrite_speed_fit
+from hil.tracking.learned.detector_config import CONFIG_KEY, rewrite_after_head
 from hil.tracking.learned.model import ModelConfig, PANet, encode_targets, first_arrival_s, loss_terms
 
 __all__ = ["TrainConfig", "TrainResult", "sha256_of", "train", "write_weights"]
@@ -105,13 +105,13 @@ def write_weights(path: Path, model: nn.Module, cfg: ModelConfig, training: dict
     return digest
 
 
-def rewrite_speed_fit_file(path: Path) -> str:
-    """`detector_config.rewrite_speed_fit` on a weights file, checked against its `.sha256` first and after."""
+def rewrite_after_head_file(path: Path) -> str:
+    """`detector_config.rewrite_after_head` on a weights file, checked against its `.sha256` first and after."""
     sidecar = path.with_name(path.name + ".sha256")
     if not sidecar.is_file() or sidecar.read_text().split()[:1] != [sha256_of(path)]:
         raise ValueError(f"{path}: missing or not the file its {sidecar.name} names")
     payload = torch.load(path, map_location="cpu", weights_only=True)
-    rewrite_speed_fit(path, payload)
+    rewrite_after_head(path, payload)
     torch.save(payload, path)
     digest = sha256_of(path)
     sidecar.write_text(f"{digest}  {path.name}\n")
@@ -481,9 +481,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--head-hard-frames", type=int, default=HEAD_HARD_FRAMES,
                    help="more head frames from the hard stratum: a bright reflection near its source")
     p.add_argument("--head-only", action="store_true", help="only (re)fit the waveform head of --out")
-    p.add_argument("--speed-fit-only", action="store_true",
-                   help="only write this code's speed-fit settings into --out's config (the head's fit does not "
-                        "read them; every other setting must be this code's)")
+    p.add_argument("--after-head-only", action="store_true",
+                   help="only write this code's speed-fit and second-look settings into --out's config (the "
+                        "head's fit does not read them; every other setting must be this code's)")
     p.add_argument("--head-data", type=Path, action="append", default=[],
                    help="with --head-only: a rig-world dataset (hil dataset --rig) whose frames join the head's "
                         "data; repeat it for more")
@@ -492,11 +492,11 @@ def main(argv: list[str] | None = None) -> None:
     a = p.parse_args(argv)
     if a.head_data and not a.head_only:
         p.error("--head-data: only with --head-only (hil train fits the head on its --data's rig-world frames)")
-    if a.speed_fit_only:
+    if a.after_head_only:
         try:
-            print(rewrite_speed_fit_file(a.out))
+            print(rewrite_after_head_file(a.out))
         except (OSError, ValueError) as exc:
-            p.error(f"--speed-fit-only: {exc}")
+            p.error(f"--after-head-only: {exc}")
         return
     if a.head_only:
         torch.set_num_threads(max(1, a.threads))
