@@ -32,7 +32,8 @@ def _fma_intrinsic(typingctx: Any, a: Any, b: Any, c: Any) -> Any:
     """a * b + c rounded once, in float32: the instruction numpy's complex64 multiply is built of.
 
     Why an intrinsic: numba has no fma, and forming it in float64 (exact product, then rounded)
-    cost a third of the loop's time.
+    made the loop a sixth slower. On a CPU without the instruction LLVM calls the C library's
+    `fmaf`, which rounds the same way, only slower.
     """
     signature = types.float32(types.float32, types.float32, types.float32)
 
