@@ -1,7 +1,9 @@
 """`LearnedDetector`: the trained network as a `Detector`; and the "most proximal waveform" rule.
 
 With a waveform head in the weights file (`waveforms.py`), the network's peaks are placed by the
-beamformer and labelled and scored by the head; without one, they are reported as they are.
+beamformer and labelled and scored by the head, and a frame in which the head finds no source gets
+a second look at the network's weaker peaks (`detector_config.SecondLookSettings`); without a head,
+the peaks are reported as they are.
 
 Weights are checked against the `.sha256` beside them before they are loaded (a mismatch is an
 error, not a warning), and loaded with `weights_only=True`. Inference runs under
@@ -132,10 +134,14 @@ class LearnedDetector:
             detections = self._detect_with_head(frame, found, out, iq.result() if found else None)
             if any(d.label == "source" for d in detections):
                 return detections
-            # no source: a second look at the network's weaker peaks (`SecondLookSettings` says why)
-            weaker = decode(out, frame.sound_speed_m_s, self.config, self.detector_config.second_look.threshold,
-                            self.max_peaks)
-            again = self._detect_with_head(frame, weaker, out, iq.result()) if weaker else []
+            # no source: a second look at the network's weaker peaks (`SecondLookSettings` says why),
+            # unless it would hand the placement the same peaks again
+            lower = self.detector_config.second_look.threshold
+            weaker = (decode(out, frame.sound_speed_m_s, self.config, lower, self.max_peaks)
+                      if lower < self.threshold else [])
+            if not weaker or weaker == found:
+                return detections
+            again = self._detect_with_head(frame, weaker, out, iq.result())
             return again if any(d.label == "source" for d in again) else detections
         out, found = self.network(frame)
         return [
