@@ -112,12 +112,13 @@ def _no_second_look(payload: dict[str, Any]) -> None:
     payload[CONFIG_KEY] = {"version": 2, "digest": "", "settings": settings}
 
 
-@pytest.mark.parametrize("edit", [_old_speed_fit, _no_second_look])
-def test_a_change_after_the_head_alone_is_written_into_the_file_and_it_loads(tmp_path: Path, edit: Any) -> None:
+@pytest.mark.parametrize(("edit", "saved_version"), [(_old_speed_fit, 1), (_no_second_look, 2)])
+def test_a_change_after_the_head_alone_is_written_into_the_file_and_it_loads(tmp_path: Path, edit: Any,
+                                                                             saved_version: int) -> None:
     """The head's fit reads neither the speed fit nor the second look: the weights and head stay, the
     config becomes this code's."""
     path = _rewrite(tmp_path, edit)
-    with pytest.raises(ValueError, match=r"version [12]"):
+    with pytest.raises(ValueError, match=f"version {saved_version}, digest"):
         LearnedDetector(path, precision="float32")
     before = torch.load(path, map_location="cpu", weights_only=True)
     train_main(["--after-head-only", "--out", str(path)])
