@@ -165,7 +165,7 @@ def bench_das(n_frames: int = 200, seed: int = 0) -> dict[str, float]:
 
 
 def bench_inference(detector_names: tuple[str, ...] = ("amplitude_aware", "das"), n_frames: int = 200,
-                    seed: int = 0, threads: int = 1, rounds: int = 5,
+                    seed: int = 0, threads: int | None = None, rounds: int = 5,
                     budget_s: float = 10.0, precision: str = "auto") -> dict[str, dict[str, Any]]:
     """ms per frame (median, p95) of each detector's `detect` on Table I frames (64 x 1024), same run.
 
@@ -175,14 +175,14 @@ def bench_inference(detector_names: tuple[str, ...] = ("amplitude_aware", "das")
     so one pass may fall wholly in such a spell; the median over the passes' frames is the typical
     frame, and the passes' own medians, reported too, show the spells.
 
-    The learned detectors run with `threads` torch threads (with 1, as by default, their baseband
-    runs on a second thread meanwhile); for them also the network alone (batch 1, `inference_mode`).
+    The learned detectors run on their own number of torch threads (`detector.default_threads`)
+    unless `threads` says another; for them also the network alone (batch 1, `inference_mode`) on
+    those threads, which each row names.
     """
     import torch
 
     from hil.tracking.learned.detector import LearnedDetector
 
-    torch.set_num_threads(threads)
     geometry = ProbeGeometry()
     rng = np.random.default_rng(seed)
     scenes = [random_scene(rng) for _ in range(n_frames)]
@@ -193,7 +193,8 @@ def bench_inference(detector_names: tuple[str, ...] = ("amplitude_aware", "das")
     figures: dict[str, dict[str, Any]] = {}
     for name in detector_names:
         det = make_detector(name, precision=precision)
-        torch.set_num_threads(threads)          # after the detector's own default
+        if threads is not None:
+            torch.set_num_threads(threads)      # after the detector's own default
         for f in frames[:10]:
             det.detect(f)
         times: list[float] = []
@@ -221,6 +222,7 @@ def bench_inference(detector_names: tuple[str, ...] = ("amplitude_aware", "das")
                     det.forward(x)
                     net.append(time.perf_counter() - t)
             row["network_median_ms"] = round(1e3 * statistics.median(net), 3)
+            row["torch_threads"] = torch.get_num_threads()
         figures[name] = row
     return figures
 
@@ -259,7 +261,10 @@ def run_benchmarks(n_frames: int, protocol_path: Path, realtime: bool = False, s
     das = figures["das_detect"]
     table.add_row("delay-and-sum detector", f"{das['median_ms']:.2f} ms/frame median, {das['p95_ms']:.2f} p95")
     for name, row in figures.get("inference", {}).items():
-        extra = f"; the network alone {row['network_median_ms']:.2f} ms" if "network_median_ms" in row else ""
+        extra = ""
+        if "network_median_ms" in row:
+            n = row["torch_threads"]
+            extra = f"; the network alone {row['network_median_ms']:.2f} ms on {n} torch thread{'s' * (n != 1)}"
         spread = ""
         if len(row["pass_median_ms"]) > 1:
             spread = f" (passes {min(row['pass_median_ms']):.2f}-{max(row['pass_median_ms']):.2f})"

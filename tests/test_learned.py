@@ -6,6 +6,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +37,7 @@ from hil.tracking.learned.dataset import (
     scene_labels,
     write_dataset,
 )
-from hil.tracking.learned.detector import MODELS_DIR, LearnedDetector, ProximalRule
+from hil.tracking.learned.detector import MODELS_DIR, LearnedDetector, ProximalRule, default_threads
 from hil.tracking.learned.detector_config import DETECTOR_CONFIG, SecondLookSettings
 from hil.tracking.learned.head_fit import HEAD_HARD_FRAMES, _targets, fit_head, hard_pair
 from hil.tracking.learned.model import (
@@ -520,13 +521,41 @@ def test_head_targets_give_a_source_precedence_over_a_nearer_artifact() -> None:
     assert _targets(labels, waves, 2e-3) == [CLASS_SOURCE, CLASS_ARTIFACT, 2, CLASS_SOURCE]
 
 
-def test_detect_with_the_baseband_on_a_second_thread_equals_the_serial_path() -> None:
+@pytest.mark.parametrize("threads", [1, 2])
+def test_detect_on_one_torch_thread_or_two_equals_the_serial_path(threads: int,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """On one thread the baseband is computed beside the network, on two after it: the same detections
+    as the placement computing it itself, and the network's output the same bits either way."""
     det = LearnedDetector(SHIPPED)
     frames, _ = _fixed_frames()
-    for frame in frames:
-        out, found = det.network(frame)
-        assert det.detect(frame) == det._detect_with_head(frame, found, out)     # iq computed in place
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    one_thread = [det.raw(frame).clone() for frame in frames]
+    submitted = []
+    side = det._side
+    assert side is not None
+    real_submit = side.submit
+    monkeypatch.setattr(side, "submit", lambda *a, **k: submitted.append(a) or real_submit(*a, **k))
+    try:
+        torch.set_num_threads(threads)
+        for frame, raw_one in zip(frames, one_thread, strict=True):
+            out, found = det.network(frame)
+            assert torch.equal(out, raw_one)
+            assert det.detect(frame) == det._detect_with_head(frame, found, out)     # iq computed in place
+    finally:
+        torch.set_num_threads(before)
+    assert len(submitted) == (len(frames) if threads == 1 else 0)               # beside only on one thread
     assert LearnedDetector(SHIPPED, use_head=False)._side is None               # no placement, no thread
+
+
+def test_the_network_takes_two_threads_where_the_process_has_two_cores(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("HIL_TORCH_THREADS", raising=False)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0})
+    assert default_threads() == 1
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(16)))
+    assert default_threads() == 2
+    monkeypatch.setenv("HIL_TORCH_THREADS", "3")
+    assert default_threads() == 3
 
 
 def test_waveform_head_refuses_other_features() -> None:

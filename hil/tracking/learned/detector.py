@@ -7,17 +7,15 @@ the peaks are reported as they are.
 
 Weights are checked against the `.sha256` beside them before they are loaded (a mismatch is an
 error, not a warning), and loaded with `weights_only=True`. Inference runs under
-`torch.inference_mode` on the CPU with one torch thread (or the environment's `HIL_TORCH_THREADS`),
-while a second thread computes the frame's baseband for the placement. Why not two torch threads:
-oneDNN's threads wait on each other whenever the host takes one of the cores away, so on a small
-or shared CPU the network on two threads is slower and less steady than one thread with the
-baseband beside it.
+`torch.inference_mode` on the CPU, on two torch threads where the process may use two cores (one
+on a single core; the environment's `HIL_TORCH_THREADS` or the `threads` argument sets another
+number). Then the frame's baseband for the placement is computed after the network, once it has
+found a peak. On one thread the baseband is computed on a second thread while the network runs.
+Why two threads and the baseband after: the network's larger convolutions run in 0.6-0.7 of their
+one-thread time on two, which is more than the baseband beside it saves, and a baseband thread
+beside two torch threads only contends with them for the cores. The network's outputs are the same
+bits on one thread or two.
 
-The network computes in bfloat16 where the CPU multiplies it natively (`precision="auto"`: AMX or
-AVX512-BF16), and in float32 elsewhere, where bfloat16 would only be emulated. Why that is
-allowed: bfloat16 moves the logits only slightly, the labels are the head's decision on many
-features besides them, and the beamformer places every apex in float32 either way, so the
-detections hardly change; a recording names the precision it ran with.
 """
 
 from __future__ import annotations
@@ -26,7 +24,7 @@ import hashlib
 import io
 import os
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +34,7 @@ import torch
 from drivers.interfaces import ChannelFrame
 from hil.checksums import check_sidecar
 from hil.tracking.amplitude import signal_amplitude
-from hil.tracking.coherent import baseband
+from hil.tracking.coherent import Band, baseband
 from hil.tracking.detection import Detection, DetectionLabel, Detector
 from hil.tracking.learned.detector_config import CONFIG_KEY, DETECTOR_CONFIG, check_saved
 from hil.tracking.learned.model import (
@@ -54,7 +52,7 @@ from hil.tracking.learned.model import (
 from hil.tracking.learned.waveforms import WaveformHead, locate_waveforms, placement_band, waveform_features
 from hil.tracking.sound_speed import with_measured_speed
 
-__all__ = ["MODELS_DIR", "LearnedDetector", "ProximalRule", "default_weights"]
+__all__ = ["MODELS_DIR", "LearnedDetector", "ProximalRule", "default_threads", "default_weights"]
 
 MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
 WEIGHTS_FORMAT = "hil-learned-v1"
@@ -98,7 +96,7 @@ class LearnedDetector:
         self.weights_path = path
         self.threshold = threshold
         self.max_detections = max_detections
-        torch.set_num_threads(threads if threads is not None else int(os.environ.get("HIL_TORCH_THREADS", "1")))
+        torch.set_num_threads(threads if threads is not None else default_threads())
         model = PANet(self.config)
         model.load_state_dict(payload["state_dict"])
         model.eval()
@@ -108,7 +106,8 @@ class LearnedDetector:
         # inference only: 9-13 % off the network, the same outputs; in bfloat16 (`precision`) about 20 % off detect
         self.forward = InferencePlan(self.model, DTYPES[self.precision])
         self._lock = threading.Lock()
-        # the baseband's thread (with a head only; the executor starts it on the first submit)
+        # the baseband's thread while the network runs on one (with a head only; the executor starts
+        # it on the first submit)
         self._side = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="hil-baseband")
                       if self.head is not None else None)
 
@@ -129,9 +128,13 @@ class LearnedDetector:
 
     def detect(self, frame: ChannelFrame) -> list[Detection]:
         if self._side is not None:
-            iq = self._side.submit(baseband, frame, placement_band(frame))   # FFTs release the GIL
+            band = placement_band(frame)
+            # on one torch thread the baseband is computed beside the network (FFTs release the GIL);
+            # on more, after it, where a peak needs it (the module's docstring says why)
+            pending = self._side.submit(baseband, frame, band) if torch.get_num_threads() == 1 else None
             out, found = self.network(frame)
-            detections = self._detect_with_head(frame, found, out, iq.result() if found else None)
+            iq = _Baseband(frame, band, pending)
+            detections = self._detect_with_head(frame, found, out, iq.get() if found else None)
             if any(d.label == "source" for d in detections):
                 return detections
             # no source: a second look at the network's weaker peaks (`SecondLookSettings` says why),
@@ -141,7 +144,7 @@ class LearnedDetector:
                       if lower < self.threshold else [])
             if not weaker or weaker == found:
                 return detections
-            again = self._detect_with_head(frame, weaker, out, iq.result())
+            again = self._detect_with_head(frame, weaker, out, iq.get())
             return again if any(d.label == "source" for d in again) else detections
         out, found = self.network(frame)
         return [
@@ -165,6 +168,29 @@ class LearnedDetector:
         found.sort(key=lambda d: -d.score)
         return with_measured_speed(frame, found[: self.max_detections], iq, placement_band(frame),
                                    settings=self.detector_config.speed_fit)
+
+
+def default_threads() -> int:
+    """The network's torch threads unless told: `HIL_TORCH_THREADS`, else two where the process may
+    use two cores or more, else one. Why no more than two: the network's layers are small, and a
+    third thread finds little left to share."""
+    if "HIL_TORCH_THREADS" in os.environ:
+        return int(os.environ["HIL_TORCH_THREADS"])
+    return 2 if len(os.sched_getaffinity(0)) >= 2 else 1
+
+
+class _Baseband:
+    """A frame's placement baseband: from the thread computing it beside the network, or computed
+    here when first asked for; once per frame either way."""
+
+    def __init__(self, frame: ChannelFrame, band: Band, pending: Future[npt.NDArray[np.complex64]] | None) -> None:
+        self.frame, self.band, self.pending = frame, band, pending
+        self.iq: npt.NDArray[np.complex64] | None = None
+
+    def get(self) -> npt.NDArray[np.complex64]:
+        if self.iq is None:
+            self.iq = self.pending.result() if self.pending is not None else baseband(self.frame, self.band)
+        return self.iq
 
 
 class ProximalRule:
