@@ -38,7 +38,6 @@ from hil.tracking.learned.dataset import (
     write_dataset,
 )
 from hil.tracking.learned.detector import MODELS_DIR, LearnedDetector, ProximalRule, default_threads
-from hil.tracking.learned.detector_config import DETECTOR_CONFIG, SecondLookSettings
 from hil.tracking.learned.head_fit import HEAD_HARD_FRAMES, _targets, fit_head, hard_pair
 from hil.tracking.learned.model import (
     InferencePlan,
@@ -212,8 +211,9 @@ def test_detections_on_fixed_frames_are_stable_and_on_the_tip() -> None:
 
 
 def _without_second_look(det: LearnedDetector) -> LearnedDetector:
-    """`det` with the second look at the detector's own threshold: it then finds nothing the first did not."""
-    det.detector_config = dataclasses.replace(DETECTOR_CONFIG, second_look=SecondLookSettings(det.threshold))
+    """`det` with the second look at the detector's own threshold: its weaker peaks are the first look's."""
+    second_look = dataclasses.replace(det.detector_config.second_look, threshold=det.threshold)
+    det.detector_config = dataclasses.replace(det.detector_config, second_look=second_look)
     return det
 
 
@@ -227,7 +227,7 @@ def test_a_frame_without_a_source_gets_a_second_look_at_weaker_peaks() -> None:
     source = Sphere(52.4e-3, 20.6e-3, 0.914e-3, 1.054)
     reflection = ReflectionArtifact(47.80e-3, 21.75e-3, 4.742e-3, 0.914e-3, 0.306)
     with_it = LearnedDetector(SHIPPED, precision="float32")
-    without = _without_second_look(LearnedDetector(SHIPPED, precision="float32"))
+    without = _without_measured_speed_look(_without_second_look(LearnedDetector(SHIPPED, precision="float32")))
     for seed in range(4):
         samples = render_frame(g, [source, reflection], 1590.0, -3.92, np.random.default_rng(seed))
         frame = ChannelFrame(samples, g.fs_hz, 1540.0, g.pitch_m, 0.0, seed, seed, 0)
@@ -237,12 +237,41 @@ def test_a_frame_without_a_source_gets_a_second_look_at_weaker_peaks() -> None:
                              for d in found) < 1.0e-3
 
 
-def test_the_second_look_leaves_a_frame_with_a_source_as_the_first_look_found_it() -> None:
+def _without_measured_speed_look(det: LearnedDetector) -> LearnedDetector:
+    """`det` with no look at the measured speed (a difference no speed can have)."""
+    second_look = dataclasses.replace(det.detector_config.second_look, measured_speed_min_difference_m_s=math.inf)
+    det.detector_config = dataclasses.replace(det.detector_config, second_look=second_look)
+    return det
+
+
+def test_a_frame_without_a_source_gets_a_look_at_the_speed_it_measured() -> None:
+    """A Table I source of the dev seed (frame 671): 72 mm beyond the array's axis at 23 mm depth, in a
+    1440 m/s medium under a 1540 header, -1.5 dB channel SNR, no artifact. At the header's speed its
+    apex lands 20 mm shallower, the patch there focuses at 0.6 and the head calls it nothing; at the
+    speed the fit measures it focuses and is a source. Measured over noise draws 0-7: 0.10-1.03 mm
+    from it with the look, at 1438-1446 m/s; without it no source in 7 of 8. Draws 0, 1, 3 and 4
+    (none without): bounds 0.5 mm (measured at most 0.29) and 3 m/s (at most 1.8)."""
+    g = ProbeGeometry()
+    source = Sphere(-72.1e-3, 23.2e-3, 1.386e-3, 0.835)
+    with_it = LearnedDetector(SHIPPED, precision="float32")
+    without = _without_measured_speed_look(LearnedDetector(SHIPPED, precision="float32"))
+    for seed in (0, 1, 3, 4):
+        samples = render_frame(g, [source], 1440.0, -1.47, np.random.default_rng(seed))
+        frame = ChannelFrame(samples, g.fs_hz, 1540.0, g.pitch_m, 0.0, seed, seed, 0)
+        assert not [d for d in without.detect(frame) if d.label == "source"]
+        found = [d for d in with_it.detect(frame) if d.label == "source"]
+        assert found
+        best = min(found, key=lambda d: math.hypot(d.lateral_m - source.lateral_m, d.axial_m - source.axial_m))
+        assert math.hypot(best.lateral_m - source.lateral_m, best.axial_m - source.axial_m) < 0.5e-3
+        assert abs(best.sound_speed_m_s - 1440.0) < 3.0
+
+
+def test_the_later_looks_leave_a_frame_with_a_source_as_the_first_look_found_it() -> None:
     """40 Table I frames: wherever the first look labels a waveform a source, the detections are its,
-    bit for bit; the second look runs only in the others."""
+    bit for bit; the second look and the look at the measured speed run only in the others."""
     shard = render_shard(ProbeGeometry(), "amplitude_aware", 4242, 1, 40, assumed_sound_speed_m_s=1540.0)
     with_it = LearnedDetector(SHIPPED, precision="float32")
-    without = _without_second_look(LearnedDetector(SHIPPED, precision="float32"))
+    without = _without_measured_speed_look(_without_second_look(LearnedDetector(SHIPPED, precision="float32")))
     with_source = 0
     for f in range(shard.n_frames):
         first = without.detect(shard.frame(f))

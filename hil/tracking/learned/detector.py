@@ -2,8 +2,8 @@
 
 With a waveform head in the weights file (`waveforms.py`), the network's peaks are placed by the
 beamformer and labelled and scored by the head, and a frame in which the head finds no source gets
-a second look at the network's weaker peaks (`detector_config.SecondLookSettings`); without a head,
-the peaks are reported as they are.
+a second look at the network's weaker peaks, then one at the speed its strongest waveform measured
+(`detector_config.SecondLookSettings` says why); without a head, the peaks are reported as they are.
 
 Weights are checked against the `.sha256` beside them before they are loaded (a mismatch is an
 error, not a warning), and loaded with `weights_only=True`. Inference runs under
@@ -20,6 +20,7 @@ bits on one thread or two.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import os
@@ -49,8 +50,14 @@ from hil.tracking.learned.model import (
     resolve_precision,
     temporal_as_2d,
 )
-from hil.tracking.learned.waveforms import WaveformHead, locate_waveforms, placement_band, waveform_features
-from hil.tracking.sound_speed import with_measured_speed
+from hil.tracking.learned.waveforms import (
+    Waveform,
+    WaveformHead,
+    locate_waveforms,
+    placement_band,
+    waveform_features,
+)
+from hil.tracking.sound_speed import fit_speed, with_measured_speed
 
 __all__ = ["MODELS_DIR", "LearnedDetector", "ProximalRule", "default_threads", "default_weights"]
 
@@ -134,18 +141,21 @@ class LearnedDetector:
             pending = self._side.submit(baseband, frame, band) if torch.get_num_threads() == 1 else None
             out, found = self.network(frame)
             iq = _Baseband(frame, band, pending)
-            detections = self._detect_with_head(frame, found, out, iq.get() if found else None)
-            if any(d.label == "source" for d in detections):
+            detections, waves = self._look(frame, found, out, iq.get() if found else None)
+            if _has_source(detections):
                 return detections
-            # no source: a second look at the network's weaker peaks (`SecondLookSettings` says why),
-            # unless it would hand the placement the same peaks again
-            lower = self.detector_config.second_look.threshold
-            weaker = (decode(out, frame.sound_speed_m_s, self.config, lower, self.max_peaks)
-                      if lower < self.threshold else [])
-            if not weaker or weaker == found:
-                return detections
-            again = self._detect_with_head(frame, weaker, out, iq.get())
-            return again if any(d.label == "source" for d in again) else detections
+            # no source: a second look at the network's weaker peaks, then one at the measured speed
+            # (`SecondLookSettings` says why), each where it can find something the first did not
+            settings = self.detector_config.second_look
+            weaker = (decode(out, frame.sound_speed_m_s, self.config, settings.threshold, self.max_peaks)
+                      if settings.threshold < self.threshold else [])
+            if weaker and weaker != found:
+                again, weaker_waves = self._look(frame, weaker, out, iq.get())
+                if _has_source(again):
+                    return again
+                waves = waves or weaker_waves
+            measured = self._at_measured_speed(frame, waves, out, iq.get()) if waves else []
+            return measured if _has_source(measured) else detections
         out, found = self.network(frame)
         return [
             Detection(_LABELS[d.cls], d.lateral_m, d.axial_m, min(max(d.score, 0.0), 1.0),
@@ -155,6 +165,11 @@ class LearnedDetector:
 
     def _detect_with_head(self, frame: ChannelFrame, peaks: list[RawDetection], out: torch.Tensor,
                           iq: npt.NDArray[np.complex64] | None = None) -> list[Detection]:
+        return self._look(frame, peaks, out, iq)[0]
+
+    def _look(self, frame: ChannelFrame, peaks: list[RawDetection], out: torch.Tensor,
+              iq: npt.NDArray[np.complex64] | None = None) -> tuple[list[Detection], list[Waveform]]:
+        """The peaks placed, labelled by the head and fitted: the detections, and the waveforms behind them."""
         assert self.head is not None
         waves = locate_waveforms(frame, peaks, out, self.config, iq)
         probs = self.head.probabilities(waveform_features(frame, waves))
@@ -166,8 +181,31 @@ class LearnedDetector:
             # the amplitude is read where the speed fit places it (`with_measured_speed`)
             found.append(Detection(_LABELS[k], w.apex.lateral_m, w.apex.axial_m, float(p[k]), 0.0))
         found.sort(key=lambda d: -d.score)
-        return with_measured_speed(frame, found[: self.max_detections], iq, placement_band(frame),
-                                   settings=self.detector_config.speed_fit)
+        placed = with_measured_speed(frame, found[: self.max_detections], iq, placement_band(frame),
+                                     settings=self.detector_config.speed_fit)
+        return placed, waves
+
+    def _at_measured_speed(self, frame: ChannelFrame, waves: list[Waveform], out: torch.Tensor,
+                           iq: npt.NDArray[np.complex64]) -> list[Detection]:
+        """The network's peaks looked at with the speed the strongest fitted waveform measured as the
+        header's (`SecondLookSettings` says why); nothing where that speed is the header's."""
+        settings = self.detector_config.second_look
+        band = placement_band(frame)
+        for w in sorted(waves, key=lambda w: -w.strength):
+            fit = fit_speed(iq, frame, band, w.apex.lateral_m, w.apex.axial_m, self.detector_config.speed_fit)
+            if fit is None:
+                continue
+            if abs(fit.speed_m_s - frame.sound_speed_m_s) <= settings.measured_speed_min_difference_m_s:
+                return []
+            at_speed = dataclasses.replace(frame, sound_speed_m_s=fit.speed_m_s)
+            peaks = (decode(out, fit.speed_m_s, self.config, self.threshold, self.max_peaks)
+                     or decode(out, fit.speed_m_s, self.config, settings.threshold, self.max_peaks))
+            return self._look(at_speed, peaks, out, iq)[0]
+        return []
+
+
+def _has_source(detections: list[Detection]) -> bool:
+    return any(d.label == "source" for d in detections)
 
 
 def default_threads() -> int:

@@ -35,7 +35,7 @@ __all__ = [
     "rewrite_after_head",
 ]
 
-VERSION = 3      # 2: the speed fit's leading reading; 3: the second look
+VERSION = 4      # 2: the speed fit's leading reading; 3: the second look; 4: its look at the measured speed
 CONFIG_KEY = "detector_config"      # the weights file's key
 AFTER_HEAD = ("speed_fit", "second_look")   # the sections the head's fit never reads
 
@@ -106,11 +106,24 @@ class SecondLookSettings:
     its network peak can stay under the detector's threshold, while the placement and the head,
     handed that peak, place and label it as surely as any. Why only there: a lower threshold in
     every frame lets weak peaks (lobes, reflections' flanks) into every frame's placement, which
-    costs more sources than it finds. The head's fit never reads this: it is fitted on the first
-    look's peaks (`head_fit`).
+    costs more sources than it finds.
+
+    A frame that still has no source is looked at once more, with the speed the strongest waveform's
+    arrival times give (`sound_speed.fit_speed`) in place of the header's: the network's peaks are
+    decoded, placed and labelled at that speed. Why: a shallow source far beyond the edge reaches
+    the array at a steep angle, where a header 50-100 m/s off the medium places its apex millimetres
+    away, in a patch that focuses poorly (coherence 0.6-0.7), and the head calls it nothing; the fit,
+    which reads the times and not the focus, places it, and at the speed it measured the waveform
+    focuses (coherence 1.0) and the head labels it a source. Where that speed is within
+    `measured_speed_min_difference_m_s` of the header's, the look would see what the first saw.
+
+    The head's fit never reads this section: it is fitted on the first look's peaks (`head_fit`).
     """
 
     threshold: float = 0.1             # the network's peak probability, against the detector's own threshold
+    # a frame still without a source is looked at once more with the speed its strongest waveform's
+    # arrival times give, where that differs from the header's by more than this (see below)
+    measured_speed_min_difference_m_s: float = 10.0
 
 
 @dataclass(frozen=True)
