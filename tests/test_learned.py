@@ -583,6 +583,11 @@ def test_the_network_takes_two_threads_where_the_process_has_two_cores(monkeypat
     assert default_threads() == 1
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(16)))
     assert default_threads() == 2
+    monkeypatch.delattr(os, "sched_getaffinity")                 # macOS, Windows: the machine's cores
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    assert default_threads() == 1
+    monkeypatch.setattr(os, "cpu_count", lambda: 8)
+    assert default_threads() == 2
     monkeypatch.setenv("HIL_TORCH_THREADS", "3")
     assert default_threads() == 3
 

@@ -16,6 +16,11 @@ one-thread time on two, which is more than the baseband beside it saves, and a b
 beside two torch threads only contends with them for the cores. The network's outputs are the same
 bits on one thread or two.
 
+The network computes in bfloat16 where the CPU multiplies it natively (`precision="auto"`: AMX or
+AVX512-BF16), and in float32 elsewhere, where bfloat16 would only be emulated. Why that is
+allowed: bfloat16 moves the logits only slightly, the labels are the head's decision on many
+features besides them, and the beamformer places every apex in float32 either way, so the
+detections hardly change; a recording names the precision it ran with.
 """
 
 from __future__ import annotations
@@ -214,7 +219,9 @@ def default_threads() -> int:
     third thread finds little left to share."""
     if "HIL_TORCH_THREADS" in os.environ:
         return int(os.environ["HIL_TORCH_THREADS"])
-    return 2 if len(os.sched_getaffinity(0)) >= 2 else 1
+    # the cores this process may run on (Linux); elsewhere (macOS, Windows) the machine's
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return 2 if cores >= 2 else 1
 
 
 class _Baseband:

@@ -6,7 +6,7 @@ scaling) silently changes what the shipped head reads. The weights file carries 
 head was fitted under (`detector_config`: version, digest, settings), and the detector refuses a
 file whose config is not this code's (`check_saved`), naming both digests. Changing a setting
 means bumping `VERSION` or refitting the head (`python -m hil.tracking.learned.train --head-only`).
-The speed fit and the second look act after the head, and the head's fit never reads them: a
+The speed fit and the later looks act after the head, and the head's fit never reads them: a
 change to those alone (`AFTER_HEAD`) is written into a file by `rewrite_after_head`
 (`train --after-head-only`), which refuses a file whose other settings are not this code's.
 """
@@ -111,7 +111,7 @@ class SecondLookSettings:
     A frame that still has no source is looked at once more, with the speed the strongest waveform's
     arrival times give (`sound_speed.fit_speed`) in place of the header's: the network's peaks are
     decoded, placed and labelled at that speed. Why: a shallow source far beyond the edge reaches
-    the array at a steep angle, where a header 50-100 m/s off the medium places its apex millimetres
+    the array at a steep angle, where a header 40-100 m/s off the medium places its apex millimetres
     away, in a patch that focuses poorly (coherence 0.6-0.7), and the head calls it nothing; the fit,
     which reads the times and not the focus, places it, and at the speed it measured the waveform
     focuses (coherence 1.0) and the head labels it a source. Where that speed is within
@@ -122,7 +122,7 @@ class SecondLookSettings:
 
     threshold: float = 0.1             # the network's peak probability, against the detector's own threshold
     # a frame still without a source is looked at once more with the speed its strongest waveform's
-    # arrival times give, where that differs from the header's by more than this (see below)
+    # arrival times give, where that differs from the header's by more than this (the docstring says why)
     measured_speed_min_difference_m_s: float = 10.0
 
 
