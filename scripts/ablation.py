@@ -7,7 +7,10 @@ frames of `scripts/kwave_frames.py`):
 - `+ placement`: the beamformer places each peak's apex (`waveforms.locate_waveforms`), and the
   speed fit places it again at the speed its arrival times give (`sound_speed.with_measured_speed`);
   labels and scores still the network's;
-- `+ head`: the shipped detector, the waveform head labelling and scoring the placed waveforms.
+- `+ head`: the shipped detector, the waveform head labelling and scoring the placed waveforms;
+- `full window only` and `leading part only`: the shipped detector with its speed fit reading one
+  part of each window (`sound_speed.fit_speed` reads both and takes the leading one only where
+  they differ by more than `leading_switch_m_s`): what that choice buys and costs.
 
 Per stage: source recall (a `source` detection within 2 mm), the median |error| of the nearest
 `source` detection within 5 mm inside and outside the aperture, and ms per frame. Not in CI:
@@ -19,6 +22,7 @@ Per stage: source recall (a `source` detection within 2 mm), the median |error| 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import statistics
 import sys
@@ -33,7 +37,7 @@ from hil.tracking.detection import Detection
 from hil.tracking.learned.dataset import CLASS_SOURCE, iter_shards, load_manifest, render_shard
 from hil.tracking.learned.detector import LearnedDetector, default_weights
 from hil.tracking.learned.waveforms import locate_waveforms, placement_band
-from hil.tracking.sound_speed import with_measured_speed
+from hil.tracking.sound_speed import SPEED_FIT, with_measured_speed
 from sim_backends.acoustics import ProbeGeometry
 
 
@@ -71,7 +75,12 @@ def main(argv: list[str] | None = None) -> int:
     full = LearnedDetector(default_weights("amplitude_aware"), precision=args.precision)
     stages = {"network": lambda f: _network(bare, f), "+ placement": lambda f: _placed(bare, f),
               "+ head": full.detect}
-    print(f"{'stage':12s} {'recall':>8s} {'in':>7s} {'out':>7s}  median |err| inside lat/ax mm  outside lat/ax mm  ms")
+    for name, switch_m_s in (("full window only", math.inf), ("leading part only", -1.0)):
+        variant = LearnedDetector(default_weights("amplitude_aware"), precision=args.precision)
+        variant.detector_config = dataclasses.replace(
+            variant.detector_config, speed_fit=dataclasses.replace(SPEED_FIT, leading_switch_m_s=switch_m_s))
+        stages[name] = variant.detect
+    print(f"{'stage':17s} {'recall':>8s} {'in':>7s} {'out':>7s}  median |err| inside lat/ax mm  outside lat/ax mm  ms")
     for name, run in stages.items():
         found = {"inside": 0, "outside": 0}
         count = {"inside": 0, "outside": 0}
@@ -106,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
 
         total = count["inside"] + count["outside"]
         rec = 100 * (found["inside"] + found["outside"]) / max(total, 1)
-        print(f"{name:12s} {rec:7.1f}% {100 * found['inside'] / max(count['inside'], 1):6.1f}% "
+        print(f"{name:17s} {rec:7.1f}% {100 * found['inside'] / max(count['inside'], 1):6.1f}% "
               f"{100 * found['outside'] / max(count['outside'], 1):6.1f}%  {med(errs['inside']):>28s}  "
               f"{med(errs['outside']):>17s}  {1e3 * statistics.median(times):.2f}", flush=True)
     return 0
