@@ -37,7 +37,7 @@ from hil.tracking.detection import Detection
 from hil.tracking.learned.dataset import CLASS_SOURCE, iter_shards, load_manifest, render_shard
 from hil.tracking.learned.detector import LearnedDetector, default_weights
 from hil.tracking.learned.waveforms import locate_waveforms, placement_band
-from hil.tracking.sound_speed import SPEED_FIT, with_measured_speed
+from hil.tracking.sound_speed import with_measured_speed
 from sim_backends.acoustics import ProbeGeometry
 
 
@@ -78,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
     for name, switch_m_s in (("full window only", math.inf), ("leading part only", -1.0)):
         variant = LearnedDetector(default_weights("amplitude_aware"), precision=args.precision)
         variant.detector_config = dataclasses.replace(
-            variant.detector_config, speed_fit=dataclasses.replace(SPEED_FIT, leading_switch_m_s=switch_m_s))
+            variant.detector_config,
+            speed_fit=dataclasses.replace(variant.detector_config.speed_fit, leading_switch_m_s=switch_m_s))
         stages[name] = variant.detect
     print(f"{'stage':17s} {'recall':>8s} {'in':>7s} {'out':>7s}  median |err| inside lat/ax mm  outside lat/ax mm  ms")
     for name, run in stages.items():

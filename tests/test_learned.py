@@ -570,7 +570,7 @@ def test_detect_on_one_torch_thread_or_two_equals_the_serial_path(threads: int,
         for frame, raw_one in zip(frames, one_thread, strict=True):
             out, found = det.network(frame)
             assert torch.equal(out, raw_one)
-            assert det.detect(frame) == det._detect_with_head(frame, found, out)     # iq computed in place
+            assert det.detect(frame) == det._look(frame, found, out)[0]     # iq computed in place
     finally:
         torch.set_num_threads(before)
     assert len(submitted) == (len(frames) if threads == 1 else 0)               # beside only on one thread

@@ -26,8 +26,10 @@ outside the aperture, where the curvature is a fraction of a cycle, 20-80 m/s of
 2-5 mm away, with a small rms that no robust weighting flags. The window's leading part holds
 the source's onset before the reflection's. That part alone is no better in general: a tip lit
 along 3 mm of its length is one waveform whose spread varies across the array, and a window cut
-through it reads 10-14 m/s slow on the bench's tip. So both are read, and the leading one is
-taken only where the two disagree by more than `leading_switch_m_s`.
+through it reads 12-19 m/s slow (`tests/test_sound_speed.py`); and, shorter, it is noisier: taken
+everywhere, it makes the learned detector's median errors on Table I 40-65 % larger
+(`scripts/ablation.py`). So both are read, and the leading one is taken only where the two
+disagree by more than `leading_switch_m_s`.
 """
 
 from __future__ import annotations

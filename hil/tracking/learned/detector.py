@@ -168,10 +168,6 @@ class LearnedDetector:
             for d in found
         ]
 
-    def _detect_with_head(self, frame: ChannelFrame, peaks: list[RawDetection], out: torch.Tensor,
-                          iq: npt.NDArray[np.complex64] | None = None) -> list[Detection]:
-        return self._look(frame, peaks, out, iq)[0]
-
     def _look(self, frame: ChannelFrame, peaks: list[RawDetection], out: torch.Tensor,
               iq: npt.NDArray[np.complex64] | None = None) -> tuple[list[Detection], list[Waveform]]:
         """The peaks placed, labelled by the head and fitted: the detections, and the waveforms behind them."""
