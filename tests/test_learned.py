@@ -390,6 +390,37 @@ def test_dataset_train_evaluate_commands(tmp_path: Path) -> None:
     assert result.exit_code == 2 and "unknown detector" in result.output
 
 
+def test_recall_is_split_by_the_frames_reflection_artifact() -> None:
+    """A detector that finds the source only in frames without an artifact scores 100 % there and
+    0 % in every reflection bin; the bins follow the brightest artifact's amplitude over the source's."""
+    from hil.tracking.learned.evaluate import reflection_bin, score_detector
+
+    assert reflection_bin(1.0, []) == "none"
+    assert reflection_bin(1.0, [0.1, 0.29]) == "below_0.3"
+    assert reflection_bin(0.8, [0.24]) == "0.3_to_0.7"          # 0.30 of the source: the upper bin
+    assert reflection_bin(1.0, [0.2, 0.69]) == "0.3_to_0.7"
+    assert reflection_bin(0.7, [0.77]) == "above_0.7"
+    assert reflection_bin(1.0, [math.nan]) == "unknown"
+    shard = render_shard(ProbeGeometry(), "amplitude_aware", 3, 0, 16)
+
+    class FindsOnlyAlone:
+        name = "finds_only_alone"
+
+        def detect(self, frame: ChannelFrame) -> list[Detection]:
+            rows = shard.labels_of(frame.frame_counter)
+            if any(shard.label_class[r] == CLASS_ARTIFACT for r in rows):
+                return []
+            return [Detection("source", float(shard.label_lateral_m[r]), float(shard.label_axial_m[r]), 0.9, 0.5)
+                    for r in rows]
+
+    split = score_detector(FindsOnlyAlone(), [shard])["source_recall_by_reflection"]
+    with_artifact = {int(f) for f, c in zip(shard.label_frame, shard.label_class, strict=True) if c == CLASS_ARTIFACT}
+    assert split["none"] == {"sources": 16 - len(with_artifact), "recall": 1.0}
+    assert 0 < len(with_artifact) < 16
+    assert sum(v["sources"] for k, v in split.items() if k != "none") == len(with_artifact)
+    assert all(v["recall"] == 0.0 for k, v in split.items() if k != "none")
+
+
 # -- the second stage: placement by the beamformer, classification by the head ----------------
 
 

@@ -8,7 +8,11 @@ Per detector:
   per axis (signed error's mean, |error|'s median and p95), split by where the apex lies (inside
   the aperture, |lateral| <= n * pitch / 2, or outside it) and by channel SNR (below / above
   -1.5 dB, the middle of Table I's -5..2 dB);
-- the same for the selected tip, and the detector's ms per frame (median).
+- the same for the selected tip, and the detector's ms per frame (median);
+- source recall by the frame's reflection artifact: none, or the brightest one's amplitude over the
+  source's (`REFLECTION_BINS`). Why: a reflection whose arrival curve runs close behind its
+  source's blends into it, and that, not the source alone, is where a detector misses; the split
+  says how much of a recall figure is owed to how often a test set draws such reflections.
 """
 
 from __future__ import annotations
@@ -29,9 +33,23 @@ from hil.tracking.registry import make_detector
 from hil.tracking.selection import select_tip
 from sim_backends.acoustics import ProbeGeometry
 
-__all__ = ["evaluate", "evaluate_rig", "print_rig_table", "print_table"]
+__all__ = ["REFLECTION_BINS", "evaluate", "evaluate_rig", "print_rig_table", "print_table", "reflection_bin",
+           "score_detector"]
 
 SNR_SPLIT_DB = -1.5
+# (name, upper bound of the brightest artifact's amplitude over the source's); "none": no artifact.
+# Table I's artifacts are 0.01-0.5 (95 %) or 0.77-1.05 (5 %) against sources of 0.7-1.1.
+REFLECTION_BINS = (("below_0.3", 0.3), ("0.3_to_0.7", 0.7), ("above_0.7", math.inf))
+
+
+def reflection_bin(source_amplitude: float, artifact_amplitudes: list[float]) -> str:
+    """The `REFLECTION_BINS` name of a source's frame; "unknown" where an amplitude is not recorded."""
+    if not artifact_amplitudes:
+        return "none"
+    relative = max(artifact_amplitudes) / source_amplitude if source_amplitude > 0 else math.nan
+    if not math.isfinite(relative):
+        return "unknown"
+    return next(name for name, upper in REFLECTION_BINS if relative < upper)
 
 
 def _stats(err_mm: list[float]) -> dict[str, float]:
@@ -76,92 +94,109 @@ def evaluate(names: list[str], data: Path | None = None, n_frames: int = 1000, s
         raise ValueError("--detectors: no detector named")
     detectors = _detectors(names, precision)
     shards = _test_shards(data, n_frames, seed, assumed_sound_speed_m_s)
-    spec = SelectionSpec()
     figures: dict[str, Any] = {"test_set": str(data) if data else (f"rendered amplitude_aware, seed {seed}, header "
                                                                   f"{assumed_sound_speed_m_s:.0f} m/s"),
                                "frames": sum(s.n_frames for s in shards), "match_mm": match_mm,
                                "error_mm": error_mm, "detectors": {}}
     for name, det in zip(names, detectors, strict=True):
-        t_start = time.perf_counter()
-        found_in = found_out = n_in = n_out = 0
-        art_frames = art_chosen = art_chosen_all = tips = 0
-        errs: dict[str, dict[str, list[float]]] = {}
-        tip_errs: dict[str, dict[str, list[float]]] = {}
-        times: list[float] = []
-        speed_errs: dict[str, list[float]] = {}    # per detected source: measured - medium, m/s
-        for shard in shards:
-            half_aperture = shard.channel_data.shape[2] * shard.element_pitch_m / 2
-            for f in range(shard.n_frames):
-                frame = shard.frame(f)
-                t = time.perf_counter()
-                dets = det.detect(frame)
-                times.append(time.perf_counter() - t)
-                tip = select_tip(dets, spec)
-                rows = shard.labels_of(f)
-                src = [r for r in rows if shard.label_class[r] == CLASS_SOURCE]
-                arts = [r for r in rows if shard.label_class[r] == CLASS_ARTIFACT]
-                snr_key = "snr_low" if shard.snr_db[f] < SNR_SPLIT_DB else "snr_high"
-                for r in src:
-                    sx, sz = 1e3 * float(shard.label_lateral_m[r]), 1e3 * float(shard.label_axial_m[r])
-                    inside = bool(abs(shard.label_lateral_m[r]) <= half_aperture)
-                    where = "inside" if inside else "outside"
-                    n_in, n_out = n_in + inside, n_out + (not inside)
-                    cands = [(math.hypot(1e3 * d.lateral_m - sx, 1e3 * d.axial_m - sz), d) for d in dets
-                             if d.label == "source"]
-                    if cands:
-                        dist, best = min(cands, key=lambda c: c[0])
-                        if dist <= match_mm:
-                            found_in, found_out = found_in + inside, found_out + (not inside)
-                            if math.isfinite(best.sound_speed_m_s):
-                                speed_errs.setdefault(where, []).append(
-                                    best.sound_speed_m_s - float(shard.sound_speed_m_s[f]))
-                        if dist <= error_mm:
-                            for key in (where, snr_key, f"{where}_{snr_key}"):
-                                e = errs.setdefault(key, {"lateral": [], "axial": []})
-                                e["lateral"].append(1e3 * best.lateral_m - sx)
-                                e["axial"].append(1e3 * best.axial_m - sz)
-                    if tip is not None:
-                        tips += 1
-                        if math.hypot(1e3 * tip.lateral_m - sx, 1e3 * tip.axial_m - sz) <= error_mm:
-                            for key in (where, snr_key):
-                                e = tip_errs.setdefault(key, {"lateral": [], "axial": []})
-                                e["lateral"].append(1e3 * tip.lateral_m - sx)
-                                e["axial"].append(1e3 * tip.axial_m - sz)
-                if arts:
-                    art_frames += 1
-                if tip is not None and arts:
-                    near_src = any(math.hypot(tip.lateral_m - shard.label_lateral_m[r], tip.axial_m
-                                              - shard.label_axial_m[r]) * 1e3 <= match_mm for r in src)
-                    near_art = any(math.hypot(tip.lateral_m - shard.label_lateral_m[r], tip.axial_m
-                                              - shard.label_axial_m[r]) * 1e3 <= match_mm for r in arts)
-                    if near_art and not near_src:
-                        art_chosen += 1
-                        art_chosen_all += 1
-        n_total = n_in + n_out
-        figures["detectors"][name] = {
-            "source_recall": round((found_in + found_out) / max(1, n_total), 4),
-            "source_recall_inside": round(found_in / max(1, n_in), 4),
-            "source_recall_outside": round(found_out / max(1, n_out), 4),
-            "sources_inside": n_in,
-            "sources_outside": n_out,
-            "tip_found_rate": round(tips / max(1, n_total), 4),
-            "artifact_chosen_as_tip_rate": round(art_chosen / max(1, art_frames), 4),
-            "artifact_chosen_as_tip_rate_all_frames": round(art_chosen_all / max(1, figures["frames"]), 4),
-            "frames_with_artifact": art_frames,
-            "localisation_mm": {k: {axis: _stats(v[axis]) for axis in ("lateral", "axial")}
-                                for k, v in sorted(errs.items())},
-            "tip_error_mm": {k: {axis: _stats(v[axis]) for axis in ("lateral", "axial")}
-                             for k, v in sorted(tip_errs.items())},
-            "speed_error_m_s": {k: _speed_stats(v) for k, v in sorted(speed_errs.items())}
-                               | {"all": _speed_stats([e for v in speed_errs.values() for e in v])},
-            "detect_ms_median": round(1e3 * float(np.median(times)), 3),
-            "wall_s": round(time.perf_counter() - t_start, 1),
-            "checksum": getattr(det, "checksum", ""),
-            "precision": getattr(det, "precision", ""),
-        }
+        figures["detectors"][name] = score_detector(det, shards, match_mm, error_mm)
         if console is not None:
             console.print(f"evaluated {name} in {figures['detectors'][name]['wall_s']} s")
     return figures
+
+
+def score_detector(det: Detector, shards: list[Shard], match_mm: float = 2.0, error_mm: float = 5.0
+                   ) -> dict[str, Any]:
+    """One detector's figures on labelled shards (the module's docstring lists them)."""
+    n_frames = sum(s.n_frames for s in shards)
+    spec = SelectionSpec()
+    t_start = time.perf_counter()
+    found_in = found_out = n_in = n_out = 0
+    by_reflection: dict[str, list[int]] = {}   # bin -> [sources, found]
+    art_frames = art_chosen = art_chosen_all = tips = 0
+    errs: dict[str, dict[str, list[float]]] = {}
+    tip_errs: dict[str, dict[str, list[float]]] = {}
+    times: list[float] = []
+    speed_errs: dict[str, list[float]] = {}    # per detected source: measured - medium, m/s
+    for shard in shards:
+        half_aperture = shard.channel_data.shape[2] * shard.element_pitch_m / 2
+        for f in range(shard.n_frames):
+            frame = shard.frame(f)
+            t = time.perf_counter()
+            dets = det.detect(frame)
+            times.append(time.perf_counter() - t)
+            tip = select_tip(dets, spec)
+            rows = shard.labels_of(f)
+            src = [r for r in rows if shard.label_class[r] == CLASS_SOURCE]
+            arts = [r for r in rows if shard.label_class[r] == CLASS_ARTIFACT]
+            snr_key = "snr_low" if shard.snr_db[f] < SNR_SPLIT_DB else "snr_high"
+            for r in src:
+                sx, sz = 1e3 * float(shard.label_lateral_m[r]), 1e3 * float(shard.label_axial_m[r])
+                inside = bool(abs(shard.label_lateral_m[r]) <= half_aperture)
+                where = "inside" if inside else "outside"
+                n_in, n_out = n_in + inside, n_out + (not inside)
+                tally = by_reflection.setdefault(
+                    reflection_bin(float(shard.label_amplitude[r]),
+                                   [float(shard.label_amplitude[a]) for a in arts]), [0, 0])
+                tally[0] += 1
+                cands = [(math.hypot(1e3 * d.lateral_m - sx, 1e3 * d.axial_m - sz), d) for d in dets
+                         if d.label == "source"]
+                if cands:
+                    dist, best = min(cands, key=lambda c: c[0])
+                    if dist <= match_mm:
+                        found_in, found_out = found_in + inside, found_out + (not inside)
+                        tally[1] += 1
+                        if math.isfinite(best.sound_speed_m_s):
+                            speed_errs.setdefault(where, []).append(
+                                best.sound_speed_m_s - float(shard.sound_speed_m_s[f]))
+                    if dist <= error_mm:
+                        for key in (where, snr_key, f"{where}_{snr_key}"):
+                            e = errs.setdefault(key, {"lateral": [], "axial": []})
+                            e["lateral"].append(1e3 * best.lateral_m - sx)
+                            e["axial"].append(1e3 * best.axial_m - sz)
+                if tip is not None:
+                    tips += 1
+                    if math.hypot(1e3 * tip.lateral_m - sx, 1e3 * tip.axial_m - sz) <= error_mm:
+                        for key in (where, snr_key):
+                            e = tip_errs.setdefault(key, {"lateral": [], "axial": []})
+                            e["lateral"].append(1e3 * tip.lateral_m - sx)
+                            e["axial"].append(1e3 * tip.axial_m - sz)
+            if arts:
+                art_frames += 1
+            if tip is not None and arts:
+                near_src = any(math.hypot(tip.lateral_m - shard.label_lateral_m[r], tip.axial_m
+                                          - shard.label_axial_m[r]) * 1e3 <= match_mm for r in src)
+                near_art = any(math.hypot(tip.lateral_m - shard.label_lateral_m[r], tip.axial_m
+                                          - shard.label_axial_m[r]) * 1e3 <= match_mm for r in arts)
+                if near_art and not near_src:
+                    art_chosen += 1
+                    art_chosen_all += 1
+    n_total = n_in + n_out
+    return {
+        "source_recall": round((found_in + found_out) / max(1, n_total), 4),
+        "source_recall_inside": round(found_in / max(1, n_in), 4),
+        "source_recall_outside": round(found_out / max(1, n_out), 4),
+        "sources_inside": n_in,
+        "sources_outside": n_out,
+        "source_recall_by_reflection": {k: {"sources": by_reflection[k][0],
+                                            "recall": round(by_reflection[k][1] / by_reflection[k][0], 4)}
+                                        for k in ("none", *(b for b, _ in REFLECTION_BINS), "unknown")
+                                        if k in by_reflection},
+        "tip_found_rate": round(tips / max(1, n_total), 4),
+        "artifact_chosen_as_tip_rate": round(art_chosen / max(1, art_frames), 4),
+        "artifact_chosen_as_tip_rate_all_frames": round(art_chosen_all / max(1, n_frames), 4),
+        "frames_with_artifact": art_frames,
+        "localisation_mm": {k: {axis: _stats(v[axis]) for axis in ("lateral", "axial")}
+                            for k, v in sorted(errs.items())},
+        "tip_error_mm": {k: {axis: _stats(v[axis]) for axis in ("lateral", "axial")}
+                         for k, v in sorted(tip_errs.items())},
+        "speed_error_m_s": {k: _speed_stats(v) for k, v in sorted(speed_errs.items())}
+                           | {"all": _speed_stats([e for v in speed_errs.values() for e in v])},
+        "detect_ms_median": round(1e3 * float(np.median(times)), 3),
+        "wall_s": round(time.perf_counter() - t_start, 1),
+        "checksum": getattr(det, "checksum", ""),
+        "precision": getattr(det, "precision", ""),
+    }
 
 
 def _speed_cell(stats: dict[str, float] | None) -> str:
@@ -192,6 +227,12 @@ def print_table(figures: dict[str, Any], console: Console) -> None:
                 f"{d['detect_ms_median']:.2f}" if first else "")
             first = False
     console.print(table)
+    for name, d in figures["detectors"].items():
+        split = d.get("source_recall_by_reflection", {})
+        cells = [f"{k.replace('_', ' ')}: {100 * v['recall']:.1f} % of {v['sources']}" for k, v in split.items()]
+        if cells:
+            console.print(f"{name}: recall by the frame's reflection artifact (none, or its amplitude over the "
+                          f"source's): " + "; ".join(cells))
 
 
 def evaluate_rig(names: list[str], rig: Any, n_frames: int = 500, seed: int = 12345, match_mm: float = 2.0,
