@@ -24,18 +24,16 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import statistics
 import sys
-import time
+from collections.abc import Callable
 from pathlib import Path
-
-import numpy as np
 
 from drivers.interfaces import ChannelFrame
 from hil.tracking.coherent import baseband
 from hil.tracking.detection import Detection
-from hil.tracking.learned.dataset import CLASS_SOURCE, iter_shards, load_manifest, render_shard
+from hil.tracking.learned.dataset import iter_shards, load_manifest, render_shard
 from hil.tracking.learned.detector import LearnedDetector, default_weights
+from hil.tracking.learned.evaluate import score_detector
 from hil.tracking.learned.waveforms import locate_waveforms, placement_band
 from hil.tracking.sound_speed import with_measured_speed
 from sim_backends.acoustics import ProbeGeometry
@@ -57,6 +55,14 @@ def _placed(det: LearnedDetector, frame: ChannelFrame) -> list[Detection]:
     found = [Detection("source" if w.evidence[0] >= w.evidence[1] else "artifact", w.apex.lateral_m,
                        w.apex.axial_m, max(w.evidence), 0.0) for w in waves]
     return with_measured_speed(frame, found, iq, band)
+
+
+@dataclasses.dataclass
+class _Stage:
+    """One stage of the detector as `score_detector` takes a detector."""
+
+    name: str
+    detect: Callable[[ChannelFrame], list[Detection]]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -83,42 +89,13 @@ def main(argv: list[str] | None = None) -> int:
         stages[name] = variant.detect
     print(f"{'stage':17s} {'recall':>8s} {'in':>7s} {'out':>7s}  median |err| inside lat/ax mm  outside lat/ax mm  ms")
     for name, run in stages.items():
-        found = {"inside": 0, "outside": 0}
-        count = {"inside": 0, "outside": 0}
-        errs: dict[str, list[tuple[float, float]]] = {"inside": [], "outside": []}
-        times = []
-        for shard in shards:
-            half = shard.channel_data.shape[2] * shard.element_pitch_m / 2
-            for f in range(shard.n_frames):
-                frame = shard.frame(f)
-                t = time.perf_counter()
-                dets = [d for d in run(frame) if d.label == "source"]
-                times.append(time.perf_counter() - t)
-                for r in shard.labels_of(f):
-                    if shard.label_class[r] != CLASS_SOURCE:
-                        continue
-                    x, z = float(shard.label_lateral_m[r]), float(shard.label_axial_m[r])
-                    where = "inside" if abs(x) <= half else "outside"
-                    count[where] += 1
-                    if not dets:
-                        continue
-                    best = min(dets, key=lambda d: math.hypot(d.lateral_m - x, d.axial_m - z))
-                    dist = math.hypot(best.lateral_m - x, best.axial_m - z)
-                    found[where] += dist <= 2e-3
-                    if dist <= 5e-3:
-                        errs[where].append((abs(best.lateral_m - x) * 1e3, abs(best.axial_m - z) * 1e3))
-
-        def med(rows: list[tuple[float, float]]) -> str:
-            if not rows:
-                return "      -"
-            a = np.asarray(rows)
-            return f"{np.median(a[:, 0]):.3f} / {np.median(a[:, 1]):.3f}"
-
-        total = count["inside"] + count["outside"]
-        rec = 100 * (found["inside"] + found["outside"]) / max(total, 1)
-        print(f"{name:17s} {rec:7.1f}% {100 * found['inside'] / max(count['inside'], 1):6.1f}% "
-              f"{100 * found['outside'] / max(count['outside'], 1):6.1f}%  {med(errs['inside']):>28s}  "
-              f"{med(errs['outside']):>17s}  {1e3 * statistics.median(times):.2f}", flush=True)
+        figures = score_detector(_Stage(name, run), shards)
+        med = {where: f"{e['lateral']['median_abs']:.3f} / {e['axial']['median_abs']:.3f}"
+               for where, e in figures["localisation_mm"].items()}
+        print(f"{name:17s} {100 * figures['source_recall']:7.1f}% {100 * figures['source_recall_inside']:6.1f}% "
+              f"{100 * figures['source_recall_outside']:6.1f}%  {med.get('inside', '-'):>28s}  "
+              f"{med.get('outside', '-'):>17s}  "
+              f"{figures['detect_ms_median']:.2f}", flush=True)
     return 0
 
 
