@@ -390,9 +390,10 @@ def test_dataset_train_evaluate_commands(tmp_path: Path) -> None:
     assert result.exit_code == 2 and "unknown detector" in result.output
 
 
-def test_recall_is_split_by_the_frames_reflection_artifact() -> None:
-    """A detector that finds the source only in frames without an artifact scores 100 % there and
-    0 % in every reflection bin; the bins follow the brightest artifact's amplitude over the source's."""
+def test_scoring_counts_the_match_radius_the_errors_the_artifact_as_tip_and_the_reflection_split() -> None:
+    """`score_detector` against detectors whose every output is known: one that places the source
+    with a set offset in frames without an artifact and reports nothing in the others, and one that
+    reports a `source` at the artifact's label."""
     from hil.tracking.learned.evaluate import reflection_bin, score_detector
 
     assert reflection_bin(1.0, []) == "none"
@@ -402,23 +403,57 @@ def test_recall_is_split_by_the_frames_reflection_artifact() -> None:
     assert reflection_bin(0.7, [0.77]) == "above_0.7"
     assert reflection_bin(1.0, [math.nan]) == "unknown"
     shard = render_shard(ProbeGeometry(), "amplitude_aware", 3, 0, 16)
+    labels = {f: list(shard.labels_of(f)) for f in range(16)}
+    with_artifact = {f for f, rows in labels.items() if any(shard.label_class[r] == CLASS_ARTIFACT for r in rows)}
+    assert 0 < len(with_artifact) < 16
 
-    class FindsOnlyAlone:
-        name = "finds_only_alone"
+    def at(r: int, dx_m: float = 0.0, dz_m: float = 0.0) -> Detection:
+        return Detection("source", float(shard.label_lateral_m[r]) + dx_m, float(shard.label_axial_m[r]) + dz_m,
+                         0.9, 0.5)
+
+    class Offset:
+        name = "offset"
+
+        def __init__(self, dx_m: float, dz_m: float) -> None:
+            self.dx_m, self.dz_m = dx_m, dz_m
 
         def detect(self, frame: ChannelFrame) -> list[Detection]:
-            rows = shard.labels_of(frame.frame_counter)
-            if any(shard.label_class[r] == CLASS_ARTIFACT for r in rows):
-                return []
-            return [Detection("source", float(shard.label_lateral_m[r]), float(shard.label_axial_m[r]), 0.9, 0.5)
-                    for r in rows]
+            f = frame.frame_counter
+            return [] if f in with_artifact else [at(r, self.dx_m, self.dz_m) for r in labels[f]]
 
-    split = score_detector(FindsOnlyAlone(), [shard])["source_recall_by_reflection"]
-    with_artifact = {int(f) for f, c in zip(shard.label_frame, shard.label_class, strict=True) if c == CLASS_ARTIFACT}
-    assert split["none"] == {"sources": 16 - len(with_artifact), "recall": 1.0}
-    assert 0 < len(with_artifact) < 16
-    assert sum(v["sources"] for k, v in split.items() if k != "none") == len(with_artifact)
-    assert all(v["recall"] == 0.0 for k, v in split.items() if k != "none")
+    alone = 16 - len(with_artifact)
+    figures = score_detector(Offset(1.2e-3, 0.9e-3), [shard])          # 1.5 mm off: found
+    assert figures["source_recall"] == round(alone / 16, 4)
+    assert figures["source_recall_by_reflection"]["none"] == {"sources": alone, "recall": 1.0}
+    assert sum(v["sources"] for v in figures["source_recall_by_reflection"].values()) == 16
+    assert all(v["recall"] == 0.0 for k, v in figures["source_recall_by_reflection"].items() if k != "none")
+    assert figures["artifact_chosen_as_tip_rate"] == 0.0
+    for split in figures["localisation_mm"].values():
+        assert split["lateral"]["mean"] == pytest.approx(1.2, abs=1e-4)       # signed: detection minus label
+        assert split["axial"]["mean"] == pytest.approx(0.9, abs=1e-4)
+        assert split["axial"]["median_abs"] == pytest.approx(0.9, abs=1e-4)
+    assert sum(figures["localisation_mm"][k]["lateral"]["n"] for k in ("inside", "outside")
+               if k in figures["localisation_mm"]) == alone
+    figures = score_detector(Offset(2.1e-3, 0.0), [shard])              # 2.1 mm off: missed, its error kept
+    assert figures["source_recall"] == 0.0
+    assert sum(figures["localisation_mm"][k]["lateral"]["n"] for k in ("inside", "outside")
+               if k in figures["localisation_mm"]) == alone
+
+    class ArtifactAsSource:
+        name = "artifact_as_source"
+
+        def detect(self, frame: ChannelFrame) -> list[Detection]:
+            return [at(r) for r in labels[frame.frame_counter] if shard.label_class[r] == CLASS_ARTIFACT]
+
+    def apart(f: int) -> bool:
+        (src,) = (r for r in labels[f] if shard.label_class[r] == CLASS_SOURCE)
+        (art,) = (r for r in labels[f] if shard.label_class[r] == CLASS_ARTIFACT)
+        return bool(math.hypot(shard.label_lateral_m[src] - shard.label_lateral_m[art],
+                               shard.label_axial_m[src] - shard.label_axial_m[art]) > 2e-3)
+
+    figures = score_detector(ArtifactAsSource(), [shard])
+    assert figures["artifact_chosen_as_tip_rate"] == round(sum(map(apart, with_artifact)) / len(with_artifact), 4)
+    assert figures["artifact_chosen_as_tip_rate"] > 0
 
 
 # -- the second stage: placement by the beamformer, classification by the head ----------------
