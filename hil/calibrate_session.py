@@ -75,7 +75,8 @@ def recording_path_for(out_file: Path) -> Path:
 def prepare_calibration(req: CalibrationRequest, spec: CalibrationSpec | None = None) -> PreparedCalibration:
     protocol, rig = req.protocol, req.rig
     spec = spec or CalibrationSpec()
-    detector = make_detector(protocol.tracking.detector, req.protocol_path.parent, protocol.tracking.precision)
+    detector = make_detector(protocol.tracking.detector, req.protocol_path.parent, protocol.tracking.precision,
+                             tip_lit_length_m=1e-3 * rig.tip_lit_length_mm)
     if req.out_file.suffix.lower() != ".json":
         raise ConfigError(f"{req.out_file}: --out: the calibration file must end in .json")
     recording = recording_path_for(req.out_file)

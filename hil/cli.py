@@ -407,11 +407,13 @@ def detect(
     detector: Annotated[str, typer.Option(help="detector name (registry), or a torch.export .pt2 program")] = (
         "amplitude_aware"),
     precision: Annotated[Precision, typer.Option(help=PRECISION_HELP)] = "auto",
+    tip_lit_length_mm: Annotated[float, typer.Option(help="how far up the tool axis its tip is lit, as a rig's "
+                                                     "tip_lit_length_mm (0: a point, a fibre's tip)")] = 0.0,
 ) -> None:
     """Run a detector and the selection rule on recorded frames."""
     from hil.tracking.learned.commands import detect_command
 
-    detect_command(frames, out, detector, console, _bad_input, precision)
+    detect_command(frames, out, detector, console, _bad_input, precision, tip_lit_length_mm)
 
 
 @app.command()

@@ -258,6 +258,9 @@ class Rig(_Model):
     nominal_probe_pose_in_base: PoseConfig
     workspace_box_mm: WorkspaceBox
     tool_rotation_deg: Vec3 = Field((180.0, 0.0, 0.0), description="tool orientation in base during sweeps")
+    tip_lit_length_mm: float = Field(0.0, ge=0, le=20, description="how far up the tool axis the laser lights "
+                                     "its tip: a fibre's or needle's tip is a point (0); beyond 2.1 mm the speed "
+                                     "fit reads each waveform's full window only (sound_speed.for_tip)")
     robot_limits: RobotLimits = RobotLimits()
     laser_limits: LaserLimits = LaserLimits()
     sim: SimSettings | None = None

@@ -19,7 +19,7 @@ import yaml
 
 from drivers.interfaces import ChannelFrame, DeviceTimeout, ScannerError, ScannerStats
 from hil.checksums import sha256_file
-from hil.config import ConfigError, Protocol
+from hil.config import ConfigError, Protocol, Rig
 from hil.recording.reader import RecordedFrame, iter_decoded, iter_frames, message_count, read_metadata
 
 TRACKING_TOPICS = ("/detection/detections", "/tracking/tip")
@@ -97,6 +97,17 @@ def recorded_protocol(metadata: dict[str, dict[str, str]], source: Path) -> Prot
         raise ConfigError(f"{source}: the recorded protocol does not load: {exc}") from exc
 
 
+def recorded_tip_lit_length_mm(metadata: dict[str, dict[str, str]], source: Path) -> float:
+    """The recorded rig's `tip_lit_length_mm` (0 for a recording whose rig does not give one)."""
+    text = metadata.get("hil.run", {}).get("rig")
+    if not text:
+        return 0.0
+    try:
+        return Rig.model_validate(yaml.safe_load(text)).tip_lit_length_mm
+    except Exception as exc:
+        raise ConfigError(f"{source}: the recorded rig does not load: {exc}") from exc
+
+
 def _to_dict(obj: Any) -> Any:
     """A decoded ROS 2 message back into the plain-dict shape the writer takes."""
     slots = getattr(obj, "__slots__", None)
@@ -147,7 +158,8 @@ def replay_run(source: Path, out_dir: Path, detector: str | None = None,
     if precision is None:
         precision = recorded_precision if detector is None and recorded_precision else tracking.precision
     tracking = tracking.model_copy(update={"precision": precision})
-    det = make_detector(tracking.detector, precision=precision)
+    det = make_detector(tracking.detector, precision=precision,
+                        tip_lit_length_m=1e-3 * recorded_tip_lit_length_mm(metadata, source))
     out_dir = Path(out_dir)
     mcap_path = out_dir / "recording.mcap"
     if mcap_path.exists():

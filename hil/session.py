@@ -69,7 +69,8 @@ def prepare_run(req: RunRequest) -> PreparedRun:
     if cal_path is None and protocol.calibration:
         cal_path = (req.protocol_path.parent / protocol.calibration).resolve()
     calibration = load_calibration(cal_path, rig, protocol) if cal_path else nominal_calibration(rig)
-    detector = make_detector(protocol.tracking.detector, req.protocol_path.parent, protocol.tracking.precision)
+    detector = make_detector(protocol.tracking.detector, req.protocol_path.parent, protocol.tracking.precision,
+                             tip_lit_length_m=1e-3 * rig.tip_lit_length_mm)
     try:
         preflight(protocol, rig, plan_sweep(protocol, rig, calibration.probe_in_base))
     except PreflightError as exc:

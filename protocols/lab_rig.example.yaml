@@ -5,6 +5,9 @@ kind: real
 nominal_probe_pose_in_base: {translation_mm: [450.0, 0.0, 100.0], rotation_deg: [180.0, 0.0, 0.0]}
 workspace_box_mm: {min_mm: [350.0, -60.0, 30.0], max_mm: [550.0, 60.0, 95.0]}
 tool_rotation_deg: [180.0, 0.0, 0.0]
+tip_lit_length_mm: 0.0             # how far up the tool axis the laser lights its tip: 0 for a fibre's or a
+                                   # needle's tip; a lit scissor tip 3 (beyond 2.1 the speed fit reads each
+                                   # waveform's full window only)
 robot_limits: {max_speed_mm_s: 100, max_accel_mm_s2: 1000}
 laser_limits: {wavelength_nm: [690, 950], prf_hz: [10, 10]}
 robot:

@@ -9,6 +9,7 @@ kind: sim
 nominal_probe_pose_in_base: {translation_mm: [450.0, 0.0, 100.0], rotation_deg: [180.0, 0.0, 0.0]}
 workspace_box_mm: {min_mm: [350.0, -60.0, 30.0], max_mm: [550.0, 60.0, 95.0]}
 tool_rotation_deg: [180.0, 0.0, 0.0]     # the tool points straight down, along the probe's axial axis
+tip_lit_length_mm: 3.0                   # what the lab knows of its tool: the scissor's lit metal (sim.tool.tip below)
 robot_limits: {max_speed_mm_s: 250, max_accel_mm_s2: 1500}
 laser_limits: {wavelength_nm: [690, 950], prf_hz: [1, 20]}
 sim:

@@ -10,7 +10,9 @@ frames of `scripts/kwave_frames.py`):
 - `+ head`: the shipped detector, the waveform head labelling and scoring the placed waveforms;
 - `full window only` and `leading part only`: the shipped detector with its speed fit reading one
   part of each window (`sound_speed.fit_speed` reads both and takes the leading one only where
-  they differ by more than `leading_switch_m_s`): what that choice buys and costs.
+  they differ by more than `leading_switch_ns` of timing scatter can explain): what that choice
+  buys and costs. `full window only` is what a rig whose tip is lit along more than 2.1 mm runs
+  (`sound_speed.for_tip`).
 
 Per stage: source recall (a `source` detection within 2 mm), the median |error| of the nearest
 `source` detection within 5 mm inside and outside the aperture, and ms per frame. Not in CI:
@@ -81,11 +83,11 @@ def main(argv: list[str] | None = None) -> int:
     full = LearnedDetector(default_weights("amplitude_aware"), precision=args.precision)
     stages = {"network": lambda f: _network(bare, f), "+ placement": lambda f: _placed(bare, f),
               "+ head": full.detect}
-    for name, switch_m_s in (("full window only", math.inf), ("leading part only", -1.0)):
+    for name, switch_ns in (("full window only", math.inf), ("leading part only", -1.0)):
         variant = LearnedDetector(default_weights("amplitude_aware"), precision=args.precision)
         variant.detector_config = dataclasses.replace(
             variant.detector_config,
-            speed_fit=dataclasses.replace(variant.detector_config.speed_fit, leading_switch_m_s=switch_m_s))
+            speed_fit=dataclasses.replace(variant.detector_config.speed_fit, leading_switch_ns=switch_ns))
         stages[name] = variant.detect
     print(f"{'stage':17s} {'recall':>8s} {'in':>7s} {'out':>7s}  median |err| inside lat/ax mm  outside lat/ax mm  ms")
     for name, run in stages.items():

@@ -49,7 +49,8 @@ def main() -> None:
     if rig.sim is None:
         raise SystemExit(f"{a.rig}: not a simulated rig (no sim section)")
     name = a.detector or protocol.tracking.detector
-    detector = make_detector(name, a.protocol.parent, protocol.tracking.precision)
+    detector = make_detector(name, a.protocol.parent, protocol.tracking.precision,
+                             tip_lit_length_m=1e-3 * rig.tip_lit_length_mm)
     selection, min_score = protocol.tracking.selection, protocol.tracking.validity.min_score
     geometry = ProbeGeometry()
     c = rig.sim.sound_speed_m_s                 # the medium's, for rendering

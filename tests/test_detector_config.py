@@ -101,7 +101,7 @@ def test_every_setting_is_in_the_digest() -> None:
 
 def _old_speed_fit(payload: dict[str, Any]) -> None:
     """The file as an earlier speed fit left it: that config's settings, version 1."""
-    settings = DetectorConfig(version=1, speed_fit=dataclasses.replace(SPEED_FIT, leading_switch_m_s=99.0))
+    settings = DetectorConfig(version=1, speed_fit=dataclasses.replace(SPEED_FIT, leading_switch_ns=99.0))
     payload[CONFIG_KEY] = settings.saved()
 
 

@@ -22,7 +22,7 @@ from hil.config import ConfigError, TrackingSpec, load_protocol
 from hil.tracking.coherent import baseband, matched_band
 from hil.tracking.das import DelayAndSumDetector
 from hil.tracking.detection import Detection
-from hil.tracking.sound_speed import SPEED_FIT, fit_speed, place_at_speed
+from hil.tracking.sound_speed import SPEED_FIT, fit_speed, for_tip, place_at_speed
 from hil.tracking.tracker import Tracker
 from sim_backends.acoustics import ProbeGeometry, ReflectionArtifact, Sphere, render_frame
 
@@ -99,18 +99,20 @@ def test_a_shallow_source_far_outside_is_fitted_from_its_placement_at_the_header
     assert math.hypot(fit.lateral_m - x, fit.axial_m - z) < 0.1e-3
 
 
-FULL_ONLY = dataclasses.replace(SPEED_FIT, leading_switch_m_s=math.inf)
-LEADING_ONLY = dataclasses.replace(SPEED_FIT, leading_switch_m_s=-1.0)
+FULL_ONLY = dataclasses.replace(SPEED_FIT, leading_switch_ns=math.inf)
+LEADING_ONLY = dataclasses.replace(SPEED_FIT, leading_switch_ns=-1.0)
 
 
-def _fits(absorbers: list, medium: float, apex_m: tuple[float, float], snr_db: float | None, seed: int) -> tuple:
-    """(full window only, leading part only, the default choice) for a rendered frame, each from the apex at 1540."""
+def _fits(absorbers: list, medium: float, apex_m: tuple[float, float], snr_db: float | None, seed: int,
+          settings: tuple = (FULL_ONLY, LEADING_ONLY, SPEED_FIT)) -> tuple:
+    """A rendered frame's fit with each of `settings` (default: full window only, leading part only, the
+    default choice), each from the apex at 1540."""
     data = render_frame(GEOMETRY, absorbers, medium, snr_db, np.random.default_rng(seed))
     frame = ChannelFrame(data, GEOMETRY.fs_hz, ASSUMED, GEOMETRY.pitch_m, 0.0, seed, seed, 0)
     band = matched_band(frame.n_samples, frame.fs_hz, 2.7e6, 0.74)
     iq = baseband(frame, band)
     x0, z0 = _apex_at_assumed_speed(medium, *apex_m)
-    return tuple(fit_speed(iq, frame, band, x0, z0, s) for s in (FULL_ONLY, LEADING_ONLY, SPEED_FIT))
+    return tuple(fit_speed(iq, frame, band, x0, z0, s) for s in settings)
 
 
 OVERLAPPED_SCENES = [   # medium m/s, source (lateral, axial, diameter) mm, reflector (lateral, axial) mm, amplitudes
@@ -126,42 +128,92 @@ def test_a_reflection_overlapping_a_source_far_outside_is_read_from_the_leading_
     The reflection arrives 0.3-1 us behind the source on every element, inside the window, and
     bends the phases smoothly; the leading part of the window reads the source alone. Noiseless
     and at -4 dB channel SNR (3 draws), measured: the full window 17.6-59.7 m/s off in all 12
-    draws; the default within 4.7 m/s and 0.42 mm in 9 of them, 9.9-17.6 m/s in the other three
-    (in one, a -4 dB draw brought the two readings within the switch's 20 m/s and the full one
-    stayed) and never further off than the full window. Bounds: 8 m/s and 0.6 mm in at least 8
-    of 12 (one draw of margin); the full window over 15 m/s off in every draw.
+    draws; the default took the leading part in all 12, within 4.7 m/s and 0.42 mm in 9 of them,
+    7.3-10.4 m/s and 0.67-0.90 mm in the other three, and never further off than the full window.
+    Bounds: 8 m/s and 0.6 mm in at least 8 of 12, the leading part in at least 11 (one draw of
+    margin each); the full window over 15 m/s off in every draw.
     """
-    good = 0
+    good = leads = 0
     for medium, source_mm, reflector_mm, amplitudes in OVERLAPPED_SCENES:
         x, z, diameter = (v * 1e-3 for v in source_mm)
         source = Sphere(x, z, diameter, amplitudes[0])
         reflection = ReflectionArtifact.from_reflector(source, reflector_mm[0] * 1e-3, reflector_mm[1] * 1e-3,
                                                        amplitudes[1])
         for snr_db, seed in [(None, 0), (-4.0, 1), (-4.0, 2), (-4.0, 3)]:
-            full, _, chosen = _fits([source, reflection], medium, (x, z), snr_db, seed)
+            full, leading, chosen = _fits([source, reflection], medium, (x, z), snr_db, seed)
             assert full is not None and chosen is not None
+            leads += chosen == leading
             assert abs(full.speed_m_s - medium) > 15.0
             assert abs(chosen.speed_m_s - medium) <= abs(full.speed_m_s - medium) + 1.0
             good += abs(chosen.speed_m_s - medium) < 8.0 and math.hypot(chosen.lateral_m - x,
                                                                          chosen.axial_m - z) < 0.6e-3
     assert good >= 8
+    assert leads >= 11
 
 
 @pytest.mark.parametrize("lateral_mm", [-15.0, 5.0, 15.0])
 def test_a_tip_lit_along_3_mm_is_read_over_the_full_window(lateral_mm):
     """The bench's tip: four 1 mm spheres along 3 mm of a tool pointing down, one waveform 2 us long.
 
-    A window cut through it reads 12-19 m/s slow (its spread varies across the array), so the
-    leading part must not be taken where it agrees with the full window within the switch's 20 m/s.
-    Measured: full within 3 m/s, leading 12-19 m/s slow; the bounds are 5 m/s and 10 m/s.
+    A window cut through it reads 12-19 m/s slow (its spread varies across the array), more than
+    timing scatter explains, so a point source's settings take the leading part; a rig that says
+    its tip is lit along 3 mm (`for_tip`) reads the full window. Measured: full within 3 m/s,
+    leading 12-19 m/s slow; the bounds are 5 m/s and 10 m/s.
     """
     x = lateral_mm * 1e-3
     tip = [Sphere(x, z, 1.0e-3, 1.0) for z in (40e-3, 39e-3, 38e-3, 37e-3)]
     full, leading, chosen = _fits(tip, 1482.0, (x, 38.5e-3), 0.0, 0)
     assert full is not None and leading is not None and chosen is not None
-    assert chosen == full
     assert abs(full.speed_m_s - 1482.0) < 5.0
     assert leading.speed_m_s < 1482.0 - 10.0
+    assert chosen == leading                                   # a point source's reading: the wrong one here
+    (lit,) = _fits(tip, 1482.0, (x, 38.5e-3), 0.0, 0, (for_tip(SPEED_FIT, 3e-3),))
+    assert lit == full
+    assert for_tip(SPEED_FIT, 2.0e-3) == SPEED_FIT            # Table I's spheres reach 2.1 mm: still a point
+
+
+def test_the_rigs_tip_sets_how_every_detector_reads_the_speed(tmp_path):
+    """`tip_lit_length_mm` reaches the speed fit of each detector kind, in a run, a calibration and
+    a replay; bad values are refused naming the field or option."""
+    from hil.calibrate_session import CalibrationRequest, prepare_calibration
+    from hil.config import load_rig
+    from hil.replay import recorded_tip_lit_length_mm
+    from hil.session import RunRequest, prepare_run
+    from hil.tracking.registry import make_detector
+
+    def switch_ns(detector) -> float:
+        inner = getattr(detector, "inner", detector)
+        config = getattr(inner, "detector_config", None)
+        return (inner.speed_fit if config is None else config.speed_fit).leading_switch_ns
+
+    assert SPEED_FIT.leading_switch_ns == 6.0
+    for name in ("amplitude_aware", "das", "point_source_proximal"):
+        assert switch_ns(make_detector(name, precision="float32")) == 6.0, name
+        assert switch_ns(make_detector(name, precision="float32", tip_lit_length_m=3e-3)) == math.inf, name
+    bench_path = ROOT / "protocols" / "sim_rig_bench.yaml"
+    bench = load_rig(bench_path)
+    assert bench.tip_lit_length_mm == 3.0
+    run = prepare_run(RunRequest(PROTOCOL, load_protocol(PROTOCOL), bench_path, bench, None, tmp_path / "r", 0, False))
+    assert switch_ns(run.detector) == math.inf
+    sim_path = ROOT / "protocols" / "sim_rig.yaml"
+    run = prepare_run(RunRequest(PROTOCOL, load_protocol(PROTOCOL), sim_path, load_rig(sim_path), None,
+                                 tmp_path / "s", 0, False))
+    assert switch_ns(run.detector) == 6.0
+    cal = prepare_calibration(CalibrationRequest(PROTOCOL, load_protocol(PROTOCOL), bench_path, bench,
+                                                 tmp_path / "c.json", 0, False))
+    assert switch_ns(cal.detector) == math.inf
+    assert recorded_tip_lit_length_mm({"hil.run": {"rig": bench_path.read_text()}}, tmp_path) == 3.0
+    assert recorded_tip_lit_length_mm({"hil.run": {}}, tmp_path) == 0.0          # a rig that does not say
+    with pytest.raises(ConfigError, match="recorded rig"):
+        recorded_tip_lit_length_mm({"hil.run": {"rig": "name: x\ntip_lit_length_mm: -1\n"}}, tmp_path)
+    bad = tmp_path / "bad_rig.yaml"
+    bad.write_text(bench_path.read_text().replace("tip_lit_length_mm: 3.0", "tip_lit_length_mm: 25"))
+    with pytest.raises(ConfigError, match=r"tip_lit_length_mm: .*less than or equal to 20"):
+        load_rig(bad)
+    result = CliRunner().invoke(app, ["detect", str(tmp_path / "f.npz"), "--out", str(tmp_path / "o.jsonl"),
+                                      "--tip-lit-length-mm", "30"])
+    assert result.exit_code == 2 and "--tip-lit-length-mm" in result.output
+    assert not (tmp_path / "o.jsonl").exists()
 
 
 def test_placing_at_another_speed_keeps_the_arrival_times():

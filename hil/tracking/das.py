@@ -54,7 +54,7 @@ from hil.tracking.coherent import (
     patch,
 )
 from hil.tracking.detection import Detection
-from hil.tracking.sound_speed import with_measured_speed
+from hil.tracking.sound_speed import SPEED_FIT, with_measured_speed
 
 __all__ = ["DasConfig", "DasImage", "DelayAndSumDetector"]
 
@@ -151,6 +151,7 @@ class DelayAndSumDetector:
 
     def __init__(self, config: DasConfig | None = None, cache_size: int = 2) -> None:
         self.config = config or DasConfig()
+        self.speed_fit = SPEED_FIT               # `registry.make_detector` sets it for the rig's tip
         self._cache_size = cache_size            # a coarse table is about 30 MB
         self._tables: OrderedDict[_Acquisition, _Tables] = OrderedDict()
         self._lock = threading.Lock()
@@ -309,4 +310,5 @@ class DelayAndSumDetector:
         strongest = max(contrasts, default=0.0)
         scored = [dataclasses.replace(d, score=d.score * min(1.0, c / strongest)) if strongest > 0 else d
                   for d, c in zip(detections, contrasts, strict=True)]
-        return with_measured_speed(frame, scored, iq, t.band, centre_frequency_hz=cfg.centre_frequency_hz)
+        return with_measured_speed(frame, scored, iq, t.band, settings=self.speed_fit,
+                                   centre_frequency_hz=cfg.centre_frequency_hz)

@@ -35,7 +35,7 @@ from drivers.interfaces import ChannelFrame
 from drivers.probe import P4_2V
 from hil.checksums import check_sidecar, sha256_file
 from hil.tracking.detection import Detection, DetectionLabel
-from hil.tracking.sound_speed import with_measured_speed
+from hil.tracking.sound_speed import SPEED_FIT, with_measured_speed
 
 __all__ = ["EXPORTED_SUFFIX", "ExportedDetector", "is_exported"]
 
@@ -54,6 +54,7 @@ class ExportedDetector:
     def __init__(self, path: Path | str) -> None:
         self.path = Path(path).resolve()
         self.name = str(self.path)
+        self.speed_fit = SPEED_FIT               # `registry.make_detector` sets it for the rig's tip
         if not self.path.is_file():
             raise ValueError(f"{self.path}: exported program not found")
         self.checksum = sha256_file(self.path)
@@ -99,7 +100,7 @@ class ExportedDetector:
                                  "(source) or 1 (artifact), score in 0..1, axial_m >= 0")
             # the amplitude is read where the speed fit places it (`with_measured_speed`)
             found.append(Detection(_LABELS[int(label)], lateral_m, axial_m, score, 0.0))
-        return with_measured_speed(frame, found, focus_first=True)
+        return with_measured_speed(frame, found, focus_first=True, settings=self.speed_fit)
 
 
 def _check_form(path: Path, out: object) -> None:

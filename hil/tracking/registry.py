@@ -7,6 +7,7 @@ made with it, and a file without one (copied without it, or edited) is refused b
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from pathlib import Path
 
@@ -88,14 +89,18 @@ def _weights_file(path: Path, precision: str) -> Detector:
         raise ConfigError(f"tracking.detector: {exc}") from None
 
 
-def make_detector(name: str, base_dir: Path | None = None, precision: str = "auto") -> Detector:
+def make_detector(name: str, base_dir: Path | None = None, precision: str = "auto",
+                  tip_lit_length_m: float = 0.0) -> Detector:
     """The registered detector `name`, or the file at path `name` (relative to `base_dir`): a weights
     file of `hil train` (`.pt`, its `.sha256` required) or an exported program (`.pt2`).
 
     `precision`: the learned networks' arithmetic (`auto`, `float32`, `bfloat16`); an exported
-    program runs as it was exported, delay-and-sum has no network.
+    program runs as it was exported, delay-and-sum has no network. `tip_lit_length_m`: how far up
+    the tool the tip is lit (the rig's `tip_lit_length_mm`), which sets how the speed fit reads
+    each waveform (`sound_speed.for_tip`).
     """
     detector = _make(name, base_dir, precision)
+    set_tip_lit_length(detector, tip_lit_length_m)
     from hil.tracking.sound_speed import compile_loops
 
     compile_loops()        # every detector places and fits with them: compiled now, not on the first frame
@@ -120,3 +125,19 @@ def _make(name: str, base_dir: Path | None, precision: str) -> Detector:
                           f"a weights file of hil train, a {WEIGHTS_SUFFIX} file, or a torch.export program, a "
                           f"{EXPORTED_SUFFIX} file)")
     return factory(precision)
+
+
+def set_tip_lit_length(detector: Detector, tip_lit_length_m: float) -> None:
+    """Set the speed fit of `detector` (and of the one a rule wraps) for a tip lit along `tip_lit_length_m`."""
+    from hil.tracking.das import DelayAndSumDetector
+    from hil.tracking.exported import ExportedDetector
+    from hil.tracking.learned.detector import LearnedDetector, ProximalRule
+    from hil.tracking.sound_speed import for_tip
+
+    if isinstance(detector, ProximalRule):
+        set_tip_lit_length(detector.inner, tip_lit_length_m)
+    elif isinstance(detector, LearnedDetector):
+        config = detector.detector_config
+        detector.detector_config = dataclasses.replace(config, speed_fit=for_tip(config.speed_fit, tip_lit_length_m))
+    elif isinstance(detector, DelayAndSumDetector | ExportedDetector):
+        detector.speed_fit = for_tip(detector.speed_fit, tip_lit_length_m)

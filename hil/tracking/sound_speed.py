@@ -24,12 +24,24 @@ arrives within the window blends into the elements' phases. Its delay behind the
 across the array, so the blend bends the times smoothly, which the fit reads as curvature: far
 outside the aperture, where the curvature is a fraction of a cycle, 20-80 m/s off and the apex
 2-5 mm away, with a small rms that no robust weighting flags. The window's leading part holds
-the source's onset before the reflection's. That part alone is no better in general: a tip lit
-along 3 mm of its length is one waveform whose spread varies across the array, and a window cut
-through it reads 12-19 m/s slow (`tests/test_sound_speed.py`); and, shorter, it is noisier: taken
-everywhere, it makes the learned detector's median errors on Table I 40-65 % larger
-(`scripts/ablation.py`). So both are read, and the leading one is taken only where the two
-disagree by more than `leading_switch_m_s`.
+the source's onset before the reflection's. Shorter, it is noisier: taken everywhere, it makes
+the learned detector's median errors on Table I 35-65 % larger (`scripts/ablation.py`). So both
+are read, and the leading one is taken only where the two disagree by more than a timing
+discrepancy can explain: `leading_switch_ns` of rms timing scatter, times what a nanosecond of it
+does to this fit's speed (`SpeedFit.speed_per_ns_m_s`). Why a time and not a speed: what a
+nanosecond does to the speed depends on how much of the curve the array sees (0.5-1.5 m/s per ns
+over Table I's frames, 5th to 95th percentile), so one speed switch is loose for some waveforms
+and tight for others. Table I's dev frames (seeds 4242, 4243) put the switch at 6 ns: 2-6 ns
+found as many sources (within one), 8 ns two fewer, and below 6 the placements outside the
+aperture spread (the median distance of the nearest source detection, seed 4243: 0.117 mm at
+6 ns, 0.160 mm at 2).
+
+Why a tip lit along more than `POINT_SOURCE_MAX_LENGTH_M` of its length reads the full window
+only (`for_tip`, from the rig's `tip_lit_length_mm`): such a tip is one waveform spread along its
+lit length, the spread varying across the array with the angle each element sees it under, so
+its onset is the lit length's near end, not its centre, and a window cut through it reads
+12-19 m/s slow on a tip lit along 3 mm (`tests/test_sound_speed.py`). A reflection only ever adds later energy; a lit
+length adds it on both sides, and the leading part then answers a different question.
 """
 
 from __future__ import annotations
@@ -59,8 +71,9 @@ from hil.tracking.coherent import (
 from hil.tracking.delay_kernel import PHASE_TABLE, check_baseband, delayed_loop
 from hil.tracking.detection import Detection
 
-__all__ = ["SPEED_FIT", "SPEED_RANGE_M_S", "SpeedFit", "SpeedFitSettings", "compile_loops", "fit_speed",
-           "place_at_speed", "speed_in_range", "with_measured_speed"]
+__all__ = ["POINT_SOURCE_MAX_LENGTH_M", "SPEED_FIT", "SPEED_RANGE_M_S", "SpeedFit",
+           "SpeedFitSettings", "compile_loops", "fit_speed", "for_tip", "place_at_speed", "speed_in_range",
+           "with_measured_speed"]
 
 SPEED_RANGE_M_S = (1300.0, 1800.0)    # what a header, a protocol number or an estimate may be
 
@@ -74,12 +87,24 @@ class SpeedFitSettings:
     # the leading reading: the stack's common delay over +-the first, each element's phase over
     # the first to the second (samples before the modelled arrival)
     leading_window_s: tuple[float, float] = (1.6e-6, 0.5e-6)
-    leading_switch_m_s: float = 20.0   # the leading reading is taken where it differs from the full one by more
+    # the leading reading is taken where it differs from the full one by more than this much rms timing
+    # scatter would move the full fit's speed; inf: the full window only (`for_tip`)
+    leading_switch_ns: float = 6.0
     max_rms_cycles: float = 0.125      # a fit whose times scatter more than this (carrier cycles) did not lock on
     tukey_c: float = 4.685             # the biweight's cut-off, in robust standard deviations
 
 
 SPEED_FIT = SpeedFitSettings()
+# the longest source the leading reading is meant for: Table I's largest sphere (2.1 mm across)
+POINT_SOURCE_MAX_LENGTH_M = 2.1e-3
+
+
+def for_tip(settings: SpeedFitSettings, tip_lit_length_m: float) -> SpeedFitSettings:
+    """`settings` for a tool whose tip is lit along `tip_lit_length_m`: beyond a point source's
+    length, the full window only (the module's docstring says why)."""
+    if tip_lit_length_m > POINT_SOURCE_MAX_LENGTH_M:
+        return replace(settings, leading_switch_ns=math.inf)
+    return settings
 
 
 def speed_in_range(speed_m_s: float) -> bool:
@@ -96,6 +121,7 @@ class SpeedFit:
     speed_m_s: float
     rms_residual_s: float        # weighted rms of the arrival times about the fitted curve
     weight: float                # the fit's confidence in the speed: 1 / its variance (s^2/m^2)
+    speed_per_ns_m_s: float      # the speed's SD per nanosecond of rms timing scatter: the geometry's part of it
 
 
 def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, lateral_m: float,
@@ -109,7 +135,8 @@ def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, la
     the carrier's phase no longer tells one cycle from the next; the parabola reproduces the times
     that were read whatever the start, so the second reading is already within a fraction of a cycle.
     This runs twice, over the full window and over its leading part, and the full one is returned
-    unless they differ by more than `settings.leading_switch_m_s` (the module's docstring says why).
+    unless they differ by more than `settings.leading_switch_ns` times the full fit's
+    `speed_per_ns_m_s` (the module's docstring says why).
 
     None when the arrival times do not determine a speed in `SPEED_RANGE_M_S` (too few elements
     reached, or times that scatter about every parabola).
@@ -122,7 +149,8 @@ def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, la
     leading = _fit(iq, frame, band, lateral_m, axial_m, settings, lead_half, lead_last)
     if full is None or leading is None:
         return leading if full is None else full
-    return leading if abs(leading.speed_m_s - full.speed_m_s) > settings.leading_switch_m_s else full
+    switch_m_s = settings.leading_switch_ns * full.speed_per_ns_m_s
+    return leading if abs(leading.speed_m_s - full.speed_m_s) > switch_m_s else full
 
 
 def _fit(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, lateral_m: float, axial_m: float,
@@ -141,12 +169,13 @@ def _fit(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, lateral
         settings.tukey_c, 0.9 * lo, 1.1 * hi, last)
     if not ok:
         return None
-    # the variance of a (= slowness^2) from the times' scatter about the fitted parabola
-    var_a_u = inv_a_u * max(1e6 * rms, 1e-4) ** 2
-    var_slowness = 1e-24 * var_a_u / length_m**4 / (4.0 * a)            # slowness = sqrt(a)
+    # the variance of a (= slowness^2) from the times' scatter about the fitted parabola, per unit
+    # (1 us) of scatter first: what the geometry alone makes of a timing error
+    var_slowness_per_us = 1e-24 * inv_a_u / length_m**4 / (4.0 * a)     # slowness = sqrt(a)
+    var_slowness = var_slowness_per_us * max(1e6 * rms, 1e-4) ** 2
     if not (lo <= c <= hi) or var_slowness <= 0 or rms * fc > settings.max_rms_cycles:
         return None
-    return SpeedFit(x, z, c, rms, 1.0 / var_slowness)
+    return SpeedFit(x, z, c, rms, 1.0 / var_slowness, 1e-3 * c * c * math.sqrt(var_slowness_per_us))
 
 
 @numba.njit(cache=True, nogil=True)

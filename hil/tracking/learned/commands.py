@@ -221,11 +221,13 @@ def train_command(data: Path, out: Path, seed: int, epochs: float, batch_size: i
 
 
 def detect_command(frames: Path, out: Path, detector: str, console: Console, bad_input: BadInput,
-                   precision: str = "auto") -> None:
+                   precision: str = "auto", tip_lit_length_mm: float = 0.0) -> None:
     from hil.tracking.learned.frames_io import detect_file
 
+    if not 0.0 <= tip_lit_length_mm <= 20.0:           # NaN fails too
+        raise bad_input(f"--tip-lit-length-mm: {tip_lit_length_mm} is outside 0-20 mm")
     try:
-        n = detect_file(frames, out, detector, precision)
+        n = detect_file(frames, out, detector, precision, 1e-3 * tip_lit_length_mm)
     except ValueError as exc:
         raise bad_input(str(exc)) from None
     console.print(f"{n} frames -> {out}")

@@ -68,12 +68,12 @@ def _speed_stats(err_m_s: list[float]) -> dict[str, float]:
             "p95_abs": round(float(np.percentile(np.abs(a), 95)), 2)}
 
 
-def _detectors(names: list[str], precision: str) -> list[Detector]:
+def _detectors(names: list[str], precision: str, tip_lit_length_m: float = 0.0) -> list[Detector]:
     """The named detectors, built before any frame is rendered: a bad name costs nothing."""
     detectors = []
     for name in names:
         try:
-            detectors.append(make_detector(name, precision=precision))
+            detectors.append(make_detector(name, precision=precision, tip_lit_length_m=tip_lit_length_m))
         except ConfigError as exc:
             raise ValueError(f"--detectors: {exc}") from None
     return detectors
@@ -252,7 +252,7 @@ def evaluate_rig(names: list[str], rig: Any, n_frames: int = 500, seed: int = 12
 
     if rig.sim is None:
         raise ValueError("--rig: not a simulated rig (no sim section)")
-    detectors = _detectors(names, precision)
+    detectors = _detectors(names, precision, 1e-3 * rig.tip_lit_length_mm)
     rotvec = rotation_vector_from_rotation(rotation_from_euler_xyz_deg(rig.tool_rotation_deg))
     world = make_world(rig.sim, rotvec, seed)
     rng = np.random.default_rng([seed, 11])

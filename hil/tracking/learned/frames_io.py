@@ -128,16 +128,18 @@ def detections_json(frame_index: int, found: list[Detection], spec: SelectionSpe
     return {"frame": frame_index, "detections": [_det_json(d) for d in found], "tip": tip_json}
 
 
-def detect_file(frames_path: Path, out: Path, detector_name: str, precision: str = "auto") -> int:
+def detect_file(frames_path: Path, out: Path, detector_name: str, precision: str = "auto",
+                tip_lit_length_m: float = 0.0) -> int:
     """Run `detector_name` on every frame of `frames_path`, write JSON lines to `out`; frame count.
 
-    `precision`: the learned network's arithmetic (`registry.make_detector`)."""
+    `precision`: the learned network's arithmetic; `tip_lit_length_m`: the tool's (both
+    `registry.make_detector`)."""
     from hil.tracking.learned.detector import LearnedDetector
     from hil.tracking.registry import make_detector
 
     ff = load_frames_file(frames_path)
     try:
-        detector = make_detector(detector_name, precision=precision)
+        detector = make_detector(detector_name, precision=precision, tip_lit_length_m=tip_lit_length_m)
     except ConfigError as exc:
         raise ValueError(f"--detector: {exc}") from None
     inner = getattr(detector, "inner", detector)
