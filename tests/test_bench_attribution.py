@@ -48,7 +48,9 @@ def bench_world(settings: SimSettings, seed: int = 0):
 def baseline():
     from hil.tracking.registry import make_detector
 
-    return make_detector("point_source_proximal", "float32")
+    # as the bench's runs build it: float32, and the speed fit for the rig's lit tip
+    return make_detector("point_source_proximal", precision="float32",
+                         tip_lit_length_m=1e-3 * load_rig(BENCH_RIG).tip_lit_length_mm)
 
 
 def rule_on_frames(settings: SimSettings, detector) -> list[dict]:
