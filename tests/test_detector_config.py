@@ -105,6 +105,17 @@ def _old_speed_fit(payload: dict[str, Any]) -> None:
     payload[CONFIG_KEY] = settings.saved()
 
 
+def _switch_in_m_s(payload: dict[str, Any]) -> None:
+    """The file as version 4 with a fixed 20 m/s switch left it (every file fine-tuned before the switch
+    became a time): its speed fit has `leading_switch_m_s` where this code has `leading_switch_ns`."""
+    settings = DetectorConfig().settings()
+    speed_fit = dict(settings["speed_fit"])
+    del speed_fit["leading_switch_ns"]
+    speed_fit["leading_switch_m_s"] = 20.0
+    settings["speed_fit"] = speed_fit
+    payload[CONFIG_KEY] = {"version": 4, "digest": "", "settings": settings}
+
+
 def _no_second_look(payload: dict[str, Any]) -> None:
     """The file as version 2 left it: the speed fit as today's, no second look."""
     settings = DetectorConfig(version=2).settings()
@@ -112,13 +123,14 @@ def _no_second_look(payload: dict[str, Any]) -> None:
     payload[CONFIG_KEY] = {"version": 2, "digest": "", "settings": settings}
 
 
-@pytest.mark.parametrize(("edit", "saved_version"), [(_old_speed_fit, 1), (_no_second_look, 2)])
+@pytest.mark.parametrize(("edit", "saved_version"), [(_old_speed_fit, 1), (_no_second_look, 2), (_switch_in_m_s, 4)])
 def test_a_change_after_the_head_alone_is_written_into_the_file_and_it_loads(tmp_path: Path, edit: Any,
                                                                              saved_version: int) -> None:
     """The head's fit reads neither the speed fit nor the second look: the weights and head stay, the
     config becomes this code's."""
     path = _rewrite(tmp_path, edit)
-    with pytest.raises(ValueError, match=f"version {saved_version}, digest"):
+    # the load error says what will do: this code's settings written in, not a refit
+    with pytest.raises(ValueError, match=f"version {saved_version}, digest.*--after-head-only"):
         LearnedDetector(path, precision="float32")
     before = torch.load(path, map_location="cpu", weights_only=True)
     train_main(["--after-head-only", "--out", str(path)])
@@ -135,6 +147,8 @@ def test_a_file_whose_placement_differs_is_not_rewritten(tmp_path: Path) -> None
         payload[CONFIG_KEY] = DetectorConfig(
             placement=dataclasses.replace(PlacementSettings(), walk_m=3e-3)).saved()
     path = _rewrite(tmp_path, edit)
+    with pytest.raises(ValueError, match=r"refit it \(python -m hil.tracking.learned.train --head-only"):
+        LearnedDetector(path, precision="float32")
     payload = torch.load(path, map_location="cpu", weights_only=True)
     original = path.read_bytes()
     with pytest.raises(ValueError, match=r"placement settings are not this code's.*--head-only"):

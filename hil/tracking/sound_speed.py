@@ -136,7 +136,8 @@ def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, la
     that were read whatever the start, so the second reading is already within a fraction of a cycle.
     This runs twice, over the full window and over its leading part, and the full one is returned
     unless they differ by more than `settings.leading_switch_ns` times the full fit's
-    `speed_per_ns_m_s` (the module's docstring says why).
+    `speed_per_ns_m_s` (the module's docstring says why); with the switch at infinity the leading
+    part is read only where the full window gives no fit.
 
     None when the arrival times do not determine a speed in `SPEED_RANGE_M_S` (too few elements
     reached, or times that scatter about every parabola).
@@ -144,6 +145,8 @@ def fit_speed(iq: npt.NDArray[np.complex64], frame: ChannelFrame, band: Band, la
     check_baseband(iq, frame.n_samples, frame.n_channels)
     half = max(2, math.ceil(settings.half_window_s * frame.fs_hz))
     full = _fit(iq, frame, band, lateral_m, axial_m, settings, half, half)
+    if full is not None and settings.leading_switch_ns == math.inf:
+        return full                     # the full window only (`for_tip`): no leading reading to weigh
     lead_half = max(2, math.ceil(settings.leading_window_s[0] * frame.fs_hz))
     lead_last = min(-round(settings.leading_window_s[1] * frame.fs_hz), lead_half - 2)
     leading = _fit(iq, frame, band, lateral_m, axial_m, settings, lead_half, lead_last)

@@ -175,10 +175,24 @@ def check_saved(path: Path, saved: object, expected: DetectorConfig = DETECTOR_C
     except (TypeError, ValueError):
         found = "unreadable"
     if version != expected.version or found != want:
+        differing = _differing_sections(saved["settings"], expected)
+        if differing and set(differing) <= set(AFTER_HEAD):
+            # only what acts after the head differs: its fit stands, the file needs this code's settings
+            raise ValueError(f"{path}: {CONFIG_KEY} version {version}, digest {found} is not this code's "
+                             f"version {expected.version}, digest {want}: its {', '.join(differing)} settings "
+                             "differ, which the head never reads; write this code's into the file "
+                             "(python -m hil.tracking.learned.train --after-head-only --out <file>)")
         raise ValueError(f"{path}: {CONFIG_KEY} version {version}, digest {found} is not this code's "
                          f"version {expected.version}, digest {want}: the waveform head was fitted under other "
                          "placement or feature settings; refit it "
                          "(python -m hil.tracking.learned.train --head-only --out <file>)")
+
+
+def _differing_sections(saved_settings: dict[str, Any], expected: DetectorConfig) -> list[str]:
+    """The config sections (besides `version`) in which a saved config differs from `expected`'s."""
+    want = expected.settings()
+    return sorted(k for k in set(want) | set(saved_settings)
+                  if k != "version" and saved_settings.get(k) != want.get(k))
 
 
 def rewrite_after_head(path: Path, payload: dict[str, Any], expected: DetectorConfig = DETECTOR_CONFIG) -> None:
@@ -193,9 +207,7 @@ def rewrite_after_head(path: Path, payload: dict[str, Any], expected: DetectorCo
     if not isinstance(saved, dict) or not isinstance(saved.get("settings"), dict):
         raise ValueError(f"{path}: no {CONFIG_KEY}: refit its head (python -m hil.tracking.learned.train "
                          "--head-only --out <file>)")
-    want = expected.settings()
-    differing = sorted(k for k in set(want) | set(saved["settings"])
-                       if k not in ("version", *AFTER_HEAD) and saved["settings"].get(k) != want.get(k))
+    differing = [k for k in _differing_sections(saved["settings"], expected) if k not in AFTER_HEAD]
     if differing:
         raise ValueError(f"{path}: its {', '.join(differing)} settings are not this code's; the head reads them: "
                          "refit it (python -m hil.tracking.learned.train --head-only --out <file>)")

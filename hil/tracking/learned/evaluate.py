@@ -113,7 +113,7 @@ def score_detector(det: Detector, shards: list[Shard], match_mm: float = 2.0, er
     t_start = time.perf_counter()
     found_in = found_out = n_in = n_out = 0
     by_reflection: dict[str, list[int]] = {}   # bin -> [sources, found]
-    art_frames = art_chosen = art_chosen_all = tips = 0
+    art_frames = art_chosen = tips = 0
     errs: dict[str, dict[str, list[float]]] = {}
     tip_errs: dict[str, dict[str, list[float]]] = {}
     times: list[float] = []
@@ -170,7 +170,6 @@ def score_detector(det: Detector, shards: list[Shard], match_mm: float = 2.0, er
                                           - shard.label_axial_m[r]) * 1e3 <= match_mm for r in arts)
                 if near_art and not near_src:
                     art_chosen += 1
-                    art_chosen_all += 1
     n_total = n_in + n_out
     return {
         "source_recall": round((found_in + found_out) / max(1, n_total), 4),
@@ -184,7 +183,7 @@ def score_detector(det: Detector, shards: list[Shard], match_mm: float = 2.0, er
                                         if k in by_reflection},
         "tip_found_rate": round(tips / max(1, n_total), 4),
         "artifact_chosen_as_tip_rate": round(art_chosen / max(1, art_frames), 4),
-        "artifact_chosen_as_tip_rate_all_frames": round(art_chosen_all / max(1, n_frames), 4),
+        "artifact_chosen_as_tip_rate_all_frames": round(art_chosen / max(1, n_frames), 4),
         "frames_with_artifact": art_frames,
         "localisation_mm": {k: {axis: _stats(v[axis]) for axis in ("lateral", "axial")}
                             for k, v in sorted(errs.items())},
